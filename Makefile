@@ -1,0 +1,48 @@
+# ncactl: `make test` and `make reproduce [SCALE=smoke|full]` set everything up on a fresh machine.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+NCACTL := $(VENV)/bin/ncactl
+SCALE  ?= full
+RESULTS ?= results
+WORKERS ?= 2
+STAMP  := $(VENV)/.installed
+
+.PHONY: install test lint reproduce report bench ising smoke clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+
+# torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
+$(STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check ncactl tests benchmarks
+	$(VENV)/bin/lint-imports
+
+# Every experiment and ablation at SCALE, the Ising figure, then the report. Resumable: finished
+# jobs are skipped, so rerunning after an interruption loses only the jobs in flight.
+reproduce: $(STAMP)
+	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),--size 16 --equilibration 200 --record 200 --replicas 4 --temperatures 1.9,2.1,2.27,2.5,3.0)
+	for e in pretraining table1 table2 table3 table4 table5 lunarlander; do \
+	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
+	done; \
+	$(NCACTL) report --results $(RESULTS); exit $${status:-0}
+
+report: $(STAMP)
+	$(NCACTL) report --results $(RESULTS)
+
+bench: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run
+
+clean:
+	rm -rf $(VENV) .pytest_cache

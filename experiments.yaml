@@ -1,0 +1,117 @@
+# ncactl experiments: the thesis "Critically Pre-Trained Neural Cellular Automata as Robot
+# Controllers", METHOD.md section 7. Resolution: defaults <- experiment overrides <- variant
+# <- scale (its per_env block last). Every key is validated (ncactl/specs.py documents each).
+# "paper:" marks a value the thesis fixes; "ours:" a value we chose, with the reason.
+
+defaults:
+  seeds: 10                      # paper: ten seeds per experiment
+  env: {id: CartPole-v1, max_steps: 2000}   # paper: validation up to 2000 steps
+  nca:
+    height: 8                    # ours: feasibility.md: 8x8 beat 12x12 at equal N (inputs nearer outputs)
+    width: 8
+    channels: 12                 # ours: as the feasibility prototype (11 information + 1 output)
+    perception: learned          # Variengien: learned 3x3 conv
+    perception_width: 32
+    hidden_width: 32
+    pre_process_width: 16
+    attention_reduction: 2
+    fire_rate: 0.5               # Variengien / paper
+    steps: 24                    # ours: feasibility.md: N=24 learned best of 10/16/24 (~0.5 cells per step at rate 0.5)
+    bound: 5.0                   # Variengien: overflow beyond +-5
+    bound_weight: 100.0          # Variengien: weight 100
+    q_scale: 10.0                # ours: Q = 10 x last channel keeps Q (<= 20 at gamma 0.95) inside the bound
+  pretrain:
+    steps: 1000                  # ours: feasibility prototype; 3000 did better (see scale 'long')
+    batch: 32
+    pool_size: 256
+    fresh_per_batch: 4
+    lr: 1.0e-3
+  ddqn:
+    steps: 3500                  # paper: 3500 optimisation steps (x3 on LunarLander)
+    tau: 0.1                     # paper: Polyak 0.1
+    lr: 1.0e-3                   # paper: AdamW 1e-3, no annealing
+    env_steps: 2                 # paper and Variengien: K = 2
+    early_memory: 1000           # paper: first 1000 transitions
+    early_fraction: 0.25         # ours: share of each batch from the early memory
+    gamma: 0.95                  # Variengien
+    batch: 32
+    lattices: 2                  # ours: lattice configurations per transition (folded into the batch)
+    eps_steps: 1500              # ours: linear 1 -> 0.05 over 1500 steps
+    validate_every: 50
+    validate_episodes: 3         # ours: one episode jumps by +-100 (feasibility.md)
+  es:
+    generations: 50              # paper: 50 generations (x3 on LunarLander)
+    mu: 20                       # ours: feasibility.md: mu 20 / sigma 0.2 moved, mu 10 / sigma 0.05 did not
+    sigma0: 0.2
+    p0: 0.05                     # paper
+    tensor_fraction: 0.1         # paper: 10% of the tensors
+    rule: lognormal              # METHOD.md: the paper's literal rule pushes p to 1 at once
+    episodes: 2
+
+variants:
+  # architectures (Tables I-II); parameter counts are matched by widening the core
+  new: {nca: {pre_process: true, post_process: true}}
+  old: {nca: {pre_process: false, post_process: false}}
+  new-no-pre-process: {nca: {pre_process: false, post_process: true}}
+  new-no-post-process: {nca: {pre_process: true, post_process: false}}
+  # pre-training methods (Tables III-IV)
+  standard: {pretrain: {method: standard}}
+  implicit: {pretrain: {method: implicit}}
+  explicit: {pretrain: {method: explicit}}
+  # control training (Table V, LunarLander)
+  ddqn: {control: ddqn}
+  es: {control: es}
+
+experiments:
+  pretraining:
+    table: "Figs. 13-14, 16"
+    title: pre-training loss and correlation length of the three methods (new architecture)
+    variants: [standard, implicit, explicit]
+    overrides: {stage: pretrain}
+  table1:
+    table: "I"
+    title: old vs new architecture (standard pre-training, DDQN, CartPole)
+    variants: [old, new]
+    overrides: {pretrain: {method: standard}, control: ddqn}
+  table2:
+    table: "II"
+    title: ablation of the pre- and post-process (standard pre-training, DDQN, CartPole)
+    variants: [new, new-no-pre-process, new-no-post-process, old]
+    overrides: {pretrain: {method: standard}, control: ddqn}
+  table3:
+    table: "III"
+    title: standard vs implicit pre-training (new architecture, DDQN, CartPole)
+    variants: [standard, implicit]
+    overrides: {control: ddqn}
+  table4:
+    table: "IV"
+    title: explicit vs implicit pre-training (new architecture, DDQN, CartPole)
+    variants: [explicit, implicit]
+    overrides: {control: ddqn}
+  table5:
+    table: "V"
+    title: DDQN vs the (mu+lambda) evolution strategy (explicit pre-training, CartPole)
+    variants: [ddqn, es]
+    overrides: {pretrain: {method: explicit}}
+  lunarlander:
+    table: "Figs. 19-20"
+    title: DDQN vs ES on LunarLander-v3, 3x budget (explicit pre-training)
+    variants: [ddqn, es]
+    overrides:
+      env: {id: LunarLander-v3}
+      pretrain: {method: explicit}
+      nca: {height: 10, width: 10}   # ours: 8 input cells + 4 output cells need a wider ring
+      ddqn: {steps: 10500}           # paper: 3x the CartPole budget
+      es: {generations: 150}         # paper: 3x
+
+scales:
+  full: {}                       # the paper's protocol counts with the sizes above
+  smoke:                         # a first look in minutes: tiny budgets, 2 seeds
+    seeds: 2
+    env: {max_steps: 100}
+    nca: {steps: 6, perception_width: 16, hidden_width: 16, channels: 8, pre_process_width: 8}
+    pretrain: {steps: 10, batch: 8, pool_size: 32, fresh_per_batch: 2, corr_steps: 8, corr_warmup: 4, input_period: 4, xi_every: 5}
+    ddqn: {steps: 20, batch: 8, lattice_pool: 32, early_memory: 40, memory: 200, eps_steps: 10, validate_every: 10, validate_episodes: 2}
+    es: {generations: 3, mu: 4, episodes: 1}
+    per_env:
+      LunarLander-v3: {ddqn: {steps: 20}, es: {generations: 3}}

@@ -1,0 +1,67 @@
+"""``evaluate --gif``: the environment frame beside the top two information channels of the lattice."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+
+from ncactl.envs import scale_observation  # noqa: E402
+from ncactl.evaluate import Condition, apply_condition  # noqa: E402
+from ncactl.nca import NCA, random_lattices, run_env_step  # noqa: E402
+from ncactl.specs import RunSpec  # noqa: E402
+
+MAX_FRAMES = 300
+
+
+@torch.no_grad()
+def write_gif(spec: RunSpec, nca: NCA, path: Path, env_seed: int, max_steps: int,
+              generator: torch.Generator, condition: Condition = Condition()) -> Path:
+    """Play one greedy episode (at most MAX_FRAMES frames) and write it as a GIF."""
+    env = gym.make(spec.env.id, max_episode_steps=max_steps, render_mode="rgb_array")
+    obs, _ = env.reset(seed=env_seed)
+    x = random_lattices(1, nca.spec, generator).unsqueeze(1)
+    pictures, lattices = [], []
+    for t in range(min(max_steps, MAX_FRAMES)):
+        scaled = torch.from_numpy(scale_observation(spec.env.id, obs)).view(1, 1, -1)
+        if condition.deleted_input is not None:
+            scaled[..., condition.deleted_input] = 0.0
+        x, q = run_env_step(nca.stacked(), x, scaled, nca, generator)
+        x = apply_condition(x, condition, t, generator)
+        pictures.append(env.render())
+        lattices.append(x[0, 0, :-1].clone())
+        obs, _, terminated, truncated, _ = env.step(int(q[0, 0].argmax()))
+        if terminated or truncated:
+            break
+    env.close()
+    stack = torch.stack(lattices)  # [T, C-1, H, W]
+    top = stack.var(dim=(0, 2, 3)).argsort(descending=True)[:2].tolist()
+    limit = float(stack[:, top].abs().max()) or 1.0
+    figure, axes = plt.subplots(1, 3, figsize=(9, 3))
+    image = axes[0].imshow(pictures[0])
+    channels = [axes[i + 1].imshow(stack[0, c], cmap="RdBu", vmin=-limit, vmax=limit) for i, c in enumerate(top)]
+    for i, c in enumerate(top):
+        axes[i + 1].set_title(f"channel {c}")
+    for axis in axes:
+        axis.set_xticks([])
+        axis.set_yticks([])
+
+    def draw(frame: int):
+        image.set_data(pictures[frame])
+        for artist, c in zip(channels, top, strict=True):
+            artist.set_data(stack[frame, c])
+        axes[0].set_title(f"step {frame + 1}")
+        return [image, *channels]
+
+    animation = FuncAnimation(figure, draw, frames=len(pictures), blit=False)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    animation.save(path, writer=PillowWriter(fps=25))
+    plt.close(figure)
+    return path

@@ -1,0 +1,259 @@
+"""The ``ncactl`` command line: a thin Typer layer over plain functions (DESIGN.md, CLI contract).
+
+Exit status: 0 success; 2 a usage or spec error (one message, no traceback); 1 a job failed
+(the others still ran and were stored; the summary lists the failures).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Annotated
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from ncactl.specs import SpecError, load_experiments  # noqa: E402
+from ncactl.store import Store, StoreError  # noqa: E402
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Train neural cellular automata as robot controllers and reproduce the thesis "
+                       "'Critically Pre-Trained NCA as Robot Controllers'. Specs live in experiments.yaml; "
+                       "results in results/ (Parquet is the source of truth, MLflow a mirror).")
+criticality_app = typer.Typer(no_args_is_help=True, help="Criticality tools: the Ising validation (Figs. 1-2).")
+app.add_typer(criticality_app, name="criticality")
+console = Console(stderr=True)
+
+ExperimentsOpt = Annotated[Path, typer.Option("--experiments", help="experiment spec file")]
+ResultsOpt = Annotated[Path, typer.Option("--results", help="results directory (the store)")]
+ScaleOpt = Annotated[str, typer.Option("--scale", help="named scale from experiments.yaml: smoke | full")]
+SeedsOpt = Annotated[int | None, typer.Option("--seeds", min=1, help="run seeds 0..N-1 (default: the spec's)")]
+SeedOpt = Annotated[int | None, typer.Option("--seed", min=0, help="run this one seed")]
+WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="parallel jobs (one torch thread each)")]
+BackendOpt = Annotated[str, typer.Option("--backend", help="local | ray")]
+RayOpt = Annotated[str | None, typer.Option("--ray-address", help="join this Ray cluster (default: local)")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="rerun jobs that are already done")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
+MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
+NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
+
+
+def fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, scale: str, seeds: int | None,
+              seed: int | None, workers: int, backend: str, ray_address: str | None, force: bool, quiet: bool,
+              mlflow_uri: str | None, no_mlflow: bool, stage: str | None = None,
+              variants: list[str] | None = None) -> None:
+    """Expand, run and summarise jobs; exit 1 when any failed."""
+    from ncactl import protocol
+    from ncactl.store import mirror_to_mlflow
+
+    if seeds is not None and seed is not None:
+        fail("give --seeds or --seed, not both")
+    if backend not in ("local", "ray"):
+        fail(f"--backend must be local or ray, not {backend!r}")
+    try:
+        specs = load_experiments(experiments)
+        jobs = protocol.expand(specs, experiment_names, scale=scale, seeds=seeds, seed=seed, variants=variants)
+        if stage == "pretrain":
+            jobs = [protocol.Job(j.spec.model_copy(update={"stage": "pretrain"}), j.seed) for j in jobs]
+        store = Store(results)
+        store.ensure_writable()
+    except (SpecError, StoreError) as error:
+        fail(str(error))
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, disable=quiet or not console.is_terminal) as bar:
+        overall = bar.add_task(f"{len(jobs)} jobs", total=len(jobs))
+        current = bar.add_task("current job", total=1, visible=workers == 1 and backend == "local")
+        counts = {"done": 0, "failed": 0, "skipped": 0, "busy": 0}
+
+        def on_outcome(outcome) -> None:
+            counts[outcome.status] += 1
+            label = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
+            bar.update(overall, advance=1, description=f"{len(jobs)} jobs ({label})")
+            if outcome.status == "failed":
+                console.print(f"[red]failed[/] {outcome.job}: {outcome.reason}")
+            elif quiet is False and outcome.status == "done":
+                console.print(f"[green]done[/] {outcome.job} in {outcome.wall_s:.1f} s")
+
+        def on_progress(done: int, total: int) -> None:
+            bar.update(current, completed=done, total=total)
+
+        try:
+            summary = protocol.run_jobs(jobs, store, workers=workers, backend=backend, ray_address=ray_address,
+                                        force=force, on_outcome=on_outcome, progress=on_progress)
+        except (StoreError, RuntimeError) as error:
+            fail(str(error))
+    if not no_mlflow:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            mirror_to_mlflow(store, mlflow_uri)
+        for warning in caught:
+            if "MLflow mirror" in str(warning.message):
+                console.print(f"[yellow]warning:[/] {warning.message}")
+    console.print(f"{summary.count('done')} done, {summary.count('skipped')} already done, "
+                  f"{summary.count('busy')} held by another process, {summary.count('failed')} failed")
+    for outcome in summary.failed:
+        console.print(f"  [red]failed[/] {outcome.job}: {outcome.reason}")
+    if summary.failed:
+        raise typer.Exit(1)
+
+
+@app.command()
+def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in experiments.yaml")],
+             seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
+             experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
+             workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+             force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
+             no_mlflow: NoMirrorOpt = False) -> None:
+    """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
+
+    Weights are cached by a content hash, so `ncactl train` reuses them. Example:
+    `ncactl pretrain pretraining --seeds 2 --scale smoke`.
+    """
+    _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
+              workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, stage="pretrain")
+
+
+@app.command()
+def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. table3")],
+          seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
+          experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
+          workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+          force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
+          no_mlflow: NoMirrorOpt = False) -> None:
+    """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
+
+    Finished jobs are skipped (same run id); `--force` reruns them. Example:
+    `ncactl train table3 --seeds 10 --workers 2`.
+    """
+    _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
+              workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow)
+
+
+@app.command()
+def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help="the variant without the pre-process")] = False,
+           no_post_process: Annotated[bool, typer.Option("--no-post-process", help="the variant without the post-process")] = False,
+           seeds: SeedsOpt = None, scale: ScaleOpt = "full",
+           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
+           workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+           force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
+           no_mlflow: NoMirrorOpt = False) -> None:
+    """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
+
+    `--no-pre-process --no-post-process` is the old architecture. Example:
+    `ncactl ablate --no-post-process --seeds 10`.
+    """
+    variant = {(False, False): None, (True, False): "new-no-pre-process",
+               (False, True): "new-no-post-process", (True, True): "old"}[(no_pre_process, no_post_process)]
+    _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=None,
+              workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, variants=[variant] if variant else None)
+
+
+@app.command()
+def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id found in the store")],
+             episodes: Annotated[int, typer.Option("--episodes", min=1, help="episodes")] = 10,
+             max_steps: Annotated[int, typer.Option("--max-steps", min=1, help="episode cap")] = 2000,
+             condition: Annotated[str, typer.Option("--condition", help="clean | noisy-update | damage | delete-input:<i>")] = "clean",
+             weights: Annotated[str, typer.Option("--weights", help="final | best")] = "final",
+             gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here")] = None,
+             seed: Annotated[int, typer.Option("--seed", min=0, help="evaluation seed")] = 0,
+             results: ResultsOpt = Path("results")) -> None:
+    """Evaluate a trained controller under a robustness condition; store and print the scores."""
+    from ncactl.evaluation_command import evaluate_run
+
+    try:
+        table = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
+                             weights=weights, gif=gif, seed=seed)
+    except (StoreError, ValueError, SpecError) as error:
+        fail(str(error))
+    out = Table(title=f"{run}: {condition}")
+    for column in table.columns:
+        out.add_column(str(column))
+    for row in table.itertuples(index=False):
+        out.add_row(*(f"{v:.1f}" if isinstance(v, float) else str(v) for v in row))
+    Console().print(out)
+
+
+@app.command()
+def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default <results>/report)")] = None,
+           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
+           sync_mlflow: Annotated[bool, typer.Option("--sync-mlflow/--no-sync-mlflow", help="bring the MLflow mirror level")] = True,
+           mlflow_uri: MlflowOpt = None) -> None:
+    """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store."""
+    from ncactl.report_command import build_report
+
+    try:
+        path, problems = build_report(Store(results), load_experiments(experiments), out)
+    except (SpecError, StoreError) as error:
+        fail(str(error))
+    for problem in problems:
+        console.print(f"[yellow]skipped unreadable file:[/] {problem}")
+    if sync_mlflow:
+        from ncactl.store import mirror_to_mlflow
+
+        mirror_to_mlflow(Store(results), mlflow_uri)
+    console.print(f"report written: {path}")
+
+
+@app.command()
+def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) -> None:
+    """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable)."""
+    from ncactl.store import mirror_to_mlflow
+
+    added = mirror_to_mlflow(Store(results), mlflow_uri)
+    console.print(f"{added} runs mirrored to MLflow")
+
+
+@criticality_app.command("ising")
+def ising(size: Annotated[list[int], typer.Option("--size", help="lattice size L (repeatable)")] = [16, 32],  # noqa: B006
+          temperatures: Annotated[str, typer.Option("--temperatures", help="comma-separated temperatures")] =
+          "1.8,1.9,2.0,2.1,2.15,2.2,2.25,2.3,2.35,2.4,2.5,2.6,2.8,3.0",
+          equilibration: Annotated[int, typer.Option("--equilibration", min=0, help="sweeps before recording")] = 1000,
+          record: Annotated[int, typer.Option("--record", min=10, help="recorded sweeps")] = 1000,
+          replicas: Annotated[int, typer.Option("--replicas", min=1, help="replicas per temperature")] = 8,
+          seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
+          results: ResultsOpt = Path("results")) -> None:
+    """Figs. 1-2: correlation length against temperature and C(r) at three temperatures (2D Ising).
+
+    The exact Tc = 2.269 is marked, beside the thesis's 2.18.
+    """
+    from ncactl.ising_command import run_ising
+
+    try:
+        temps = [float(t) for t in temperatures.split(",") if t.strip()]
+    except ValueError:
+        fail(f"--temperatures must be comma-separated numbers, got {temperatures!r}")
+    try:
+        figures, peaks = run_ising(Store(results), sizes=size, temperatures=temps, equilibration=equilibration,
+                                   record=record, replicas=replicas, seed=seed, console=console)
+    except StoreError as error:
+        fail(str(error))
+    for L, peak in peaks.items():
+        console.print(f"L = {L}: xi peaks at T = {peak:.3f} (exact Tc = 2.269)")
+    for figure in figures:
+        console.print(f"figure: {figure}")
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        console.print("interrupted; finished runs are stored, rerun to resume")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

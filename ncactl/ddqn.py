@@ -1,0 +1,172 @@
+"""Double DQN control training of an NCA (METHOD.md section 4, the thesis's Appendix A).
+
+One loop, read top to bottom. Per optimisation step:
+
+1. act: take a state from the environment pool and a lattice from the lattice pool, run K
+   epsilon-greedy environment steps (the lattice persists), store the transitions, write the
+   lattice back;
+2. learn: sample B transitions (a fixed share from the early memory), pair each with N lattice
+   configurations from the pool, all folded into one batch of B*N lattices, and regress
+   ``Q_policy(s, a, L_i)`` on the target of eq. 8,
+   ``r + (1 - done) * gamma * mean_i Q_target(s', argmax_a' Q_policy(s', a', L_i'), L_i')``,
+   where ``L_i'`` is the lattice after processing ``s`` (the lattice is the controller's memory).
+   The loss is the MSE summed over the N lattices, plus the bound penalty; AdamW; Polyak
+   averaging (tau) of the target network after every step;
+3. validate every V steps: greedy, fresh resets, fresh lattices, up to max_steps.
+
+Epsilon follows a linear schedule from ``eps_start`` to ``eps_end`` over ``eps_steps``
+optimisation steps (the thesis gives none; Variengien decays 0.999 per transition, which reaches
+0.05 after ~3000 transitions: about the same length).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ncactl import records
+from ncactl.envs import EnvPool, env_info, scale_observation
+from ncactl.evaluate import run_episodes
+from ncactl.nca import NCA, LatticePool, bound_penalty, run_env_step, stack_params
+from ncactl.replay import ReplayMemory
+from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
+from ncactl.specs import RunSpec
+
+
+@dataclass
+class ControlResult:
+    """What a control-training run returns: final and best weights, the validation curve."""
+
+    state: dict[str, Tensor]
+    best_state: dict[str, Tensor]
+    curve_steps: list[int] = field(default_factory=list)
+    curve_scores: list[float] = field(default_factory=list)
+    evals: list[tuple[int, int, int, float, int]] = field(default_factory=list)
+    nonfinite_replaced: int = 0
+    wall_s: float = 0.0
+
+
+def epsilon(step: int, spec) -> float:
+    """Linear epsilon schedule over optimisation steps."""
+    fraction = min(1.0, step / spec.eps_steps)
+    return spec.eps_start + fraction * (spec.eps_end - spec.eps_start)
+
+
+def validate(nca: NCA, params, spec: RunSpec, episodes: int, rng: np.random.Generator,
+             generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Greedy validation episodes; returns (seeds [E], scores [E], lengths [E])."""
+    seeds = episode_seeds(rng, episodes, evaluation=True)
+    result = run_episodes(params, nca, spec.env.id, seeds.reshape(-1, 1), spec.env.max_steps, generator)
+    return seeds, result.score[:, 0], result.length[:, 0]
+
+
+def polyak(target: NCA, policy: NCA, tau: float) -> None:
+    with torch.no_grad():
+        for name, param in target.params.items():
+            param.lerp_(policy.params[name], tau)
+
+
+def td_targets(policy: NCA, target: NCA, after_s: Tensor, next_obs: Tensor, reward: Tensor, done: Tensor,
+               gamma: float, n_lattices: int, generator: torch.Generator) -> Tensor:
+    """Eq. 8 averaged over the lattice configurations, with ``(1 - done)``.
+
+    Policy and target networks step the same lattices as a population of two (one call).
+
+    Args:
+        after_s: [B*N, 1, C, H, W] lattices after processing s (detached); next_obs: [B*N, 1, D];
+        reward, done: [B]. Rows are ordered transition-major: row b*N + i is transition b, lattice i.
+    Returns:
+        Q* [B].
+    """
+    with torch.no_grad():
+        both = stack_params([{k: v.detach() for k, v in policy.params.items()},
+                             {k: v.detach() for k, v in target.params.items()}])
+        _, q = run_env_step(both, after_s.expand(-1, 2, -1, -1, -1), next_obs.expand(-1, 2, -1), policy, generator)
+        greedy = q[:, 0].argmax(dim=-1, keepdim=True)  # [B*N, 1]
+        q_next = q[:, 1].gather(1, greedy).view(-1, n_lattices).mean(dim=1)  # [B]
+        return reward + (1.0 - done) * gamma * q_next
+
+
+def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
+               log: records.Log = records.no_log,
+               progress: records.Progress = records.no_progress) -> ControlResult:
+    """Train a pre-trained NCA with Double DQN; return its weights and validation curve."""
+    d, info, started = spec.ddqn, env_info(spec.env.id), time.time()
+    policy = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
+    policy.params.load_state_dict(initial_state)
+    target = copy.deepcopy(policy)
+    optimiser = torch.optim.AdamW(policy.parameters(), lr=d.lr, weight_decay=d.weight_decay)
+    lattices = LatticePool(d.lattice_pool, spec.nca, torch_generator(seed, "lattice"))
+    envs = EnvPool(spec.env.id, d.env_pool, spec.env.max_steps, numpy_rng(seed, "env"))
+    memory = ReplayMemory(info.obs_dim, d.early_memory, d.memory, d.early_fraction)
+    explore, replay, eval_rng = numpy_rng(seed, "explore"), numpy_rng(seed, "replay"), numpy_rng(seed, "eval")
+    fire, eval_gen = torch_generator(seed, "fire"), torch_generator(seed, "eval")
+    result = ControlResult(state={}, best_state=copy.deepcopy(initial_state))
+    best = -np.inf
+
+    def act(step: int) -> None:
+        slot, obs = envs.sample()
+        index, x = lattices.sample(1, 0)
+        x = x.unsqueeze(1)
+        eps = epsilon(step, d)
+        for _ in range(d.env_steps):
+            scaled = scale_observation(spec.env.id, obs)
+            with torch.no_grad():
+                x, q = run_env_step(policy.stacked(), x, torch.from_numpy(scaled).view(1, 1, -1), policy, fire)
+            action = int(explore.integers(info.n_actions)) if explore.random() < eps else int(q[0, 0].argmax())
+            next_obs, reward, terminated, truncated = envs.step(slot, action)
+            memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated)
+            if terminated or truncated:
+                break
+            obs = next_obs
+        lattices.put_back(index, x[:, 0])
+
+    while len(memory) < d.batch:
+        act(0)
+    for step in range(1, d.steps + 1):
+        act(step)
+        obs, action, reward, next_obs, done = (torch.from_numpy(a) for a in memory.sample(d.batch, replay))
+        n, rows = d.lattices, d.batch * d.lattices
+        index, x = lattices.sample(rows, d.fresh_lattices)
+        x = x.unsqueeze(1)
+        after_s, q = run_env_step(policy.stacked(), x, obs.repeat_interleave(n, 0).unsqueeze(1), policy, fire)
+        q_taken = q[:, 0].gather(1, action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
+        q_star = td_targets(policy, target, after_s.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
+                            reward, done, d.gamma, n, fire)
+        td_loss = (q_taken - q_star.unsqueeze(1)).square().mean(dim=0).sum()
+        loss = td_loss + bound_penalty(after_s, spec.nca)
+        if not torch.isfinite(loss):
+            raise records.TrainingDiverged(f"DDQN loss became {float(loss)} at step {step}")
+        optimiser.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), d.grad_clip)
+        optimiser.step()
+        polyak(target, policy, d.tau)
+        lattices.put_back(index, after_s[:, 0])
+        values = {records.TRAIN_TD_LOSS: float(td_loss.detach()), records.TRAIN_EPSILON: epsilon(step, d),
+                  records.TRAIN_Q_MEAN: float(q_taken.detach().mean())}
+        if step % d.validate_every == 0 or step == d.steps:
+            seeds, scores, lengths = validate(policy, policy.stacked(), spec, d.validate_episodes, eval_rng, eval_gen)
+            score = float(scores.mean())
+            result.curve_steps.append(step)
+            result.curve_scores.append(score)
+            result.evals.extend((step, e, int(s), float(v), int(n_))
+                                for e, (s, v, n_) in enumerate(zip(seeds, scores, lengths, strict=True)))
+            values[records.VALIDATION_SCORE] = score
+            if score > best:
+                best = score
+                result.best_state = {k: v.detach().clone() for k, v in policy.params.items()}
+        log(step, values)
+        progress(step, d.steps)
+    values = {records.TRAIN_NONFINITE: float(lattices.nonfinite_replaced)}
+    log(d.steps, values)
+    result.state = {k: v.detach().clone() for k, v in policy.params.items()}
+    result.nonfinite_replaced = lattices.nonfinite_replaced
+    result.wall_s = time.time() - started
+    envs.close()
+    return result

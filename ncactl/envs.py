@@ -1,0 +1,477 @@
+"""Environments for control training: factory, environment pool, batched evaluation.
+
+Implements the environment side of METHOD.md section 4 (the DDQN environment pool: sample a
+stored start state, run K steps from it, put the reached state back, replace finished episodes by
+fresh resets) and section 5 (evaluate a whole ES population at once on vectorised environments,
+see also DESIGN.md "Performance design").
+
+- ``ENV_INFO`` / ``make_env``: the two supported gymnasium ids with their sizes, step caps,
+  observation scales and success thresholds. CartPole-v1 is made with ``max_episode_steps=2000``
+  (gymnasium's default is 500); LunarLander-v3 has 4 discrete actions.
+- ``EnvPool``: CartPole keeps one gymnasium env and a stored state per slot (its state is
+  settable); every other env keeps one live gymnasium instance per slot (Box2D state is not
+  settable). Both give the same transitions for the same actions and reset seeds.
+- ``make_batched_env``: ``n`` episodes stepped together without autoreset. CartPole uses a numpy
+  step of gymnasium's own equations (same expression order, so results are bitwise equal);
+  others step a list of gymnasium envs in a loop.
+- ``AutoresetFilter``: drops the NEXT_STEP autoreset steps of gymnasium vector envs, which are
+  resets with reward 0 and must never enter a replay memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from gymnasium.utils import seeding
+from gymnasium.wrappers import TimeLimit
+
+CARTPOLE = "CartPole-v1"
+LUNARLANDER = "LunarLander-v3"
+DEFAULT_MAX_STEPS = 2000
+_SEED_BOUND = 2**32  # reset seeds are drawn in [0, 2**32)
+
+
+def _frozen(values: list[float]) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float32)
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: ndarray fields make == ambiguous
+class EnvInfo:
+    """Static facts about one supported environment.
+
+    Attributes:
+        obs_dim: observation size.
+        n_actions: number of discrete actions.
+        max_steps: default episode cap (METHOD.md section 4: validation runs up to 2000 steps).
+        obs_scale: float32 [obs_dim], read-only. Divide an observation by it
+            (``scale_observation``) so typical values lie roughly in [-1, 1].
+        success_low: score counted as "training propensity" success (CartPole 150, Lunar 100).
+        success_high: score counted as policy success (CartPole 500, LunarLander 200).
+        score: what an episode's score is: ``"steps"`` survived or episode ``"return"``.
+    """
+
+    obs_dim: int
+    n_actions: int
+    max_steps: int
+    obs_scale: np.ndarray
+    success_low: float
+    success_high: float
+    score: str
+
+
+# Observation scales: the 99-99.9th percentile of |obs| over 300 random-action episodes and 20
+# episodes of a noisy balancing controller (CartPole), 100 random and 60 heuristic / noisy
+# heuristic episodes (LunarLander), rounded. CartPole: x and theta use the termination bounds
+# 2.4 m and 12 deg = 0.2095 rad; |xdot| q99.9 = 1.8 (max 2.0), |thetadot| q99.9 = 2.7 (max 3.1).
+# LunarLander: |x| <= 1.0; y starts near 1.4 (max 1.6); |vx|, |vy| q99 ~ 1.5; |angle| q99 1.7
+# on random episodes, < 0.5 when controlled; |angular velocity| q99 2.5; legs are 0/1 flags.
+# (Variengien et al. multiplied CartPole observations by [2.0, 0.25, 4.0, 0.15] instead, which
+# maps the same ranges to about [-4.8, 4.8] x [-0.5, 0.5] x [-0.84, 0.84] x [-0.45, 0.45].)
+ENV_INFO: dict[str, EnvInfo] = {
+    CARTPOLE: EnvInfo(
+        obs_dim=4,
+        n_actions=2,
+        max_steps=DEFAULT_MAX_STEPS,
+        obs_scale=_frozen([2.4, 2.0, 0.2095, 3.0]),
+        success_low=150.0,
+        success_high=500.0,
+        score="steps",
+    ),
+    LUNARLANDER: EnvInfo(
+        obs_dim=8,
+        n_actions=4,
+        max_steps=DEFAULT_MAX_STEPS,
+        obs_scale=_frozen([1.0, 1.5, 1.5, 1.5, 1.5, 2.5, 1.0, 1.0]),
+        success_low=100.0,
+        success_high=200.0,
+        score="return",
+    ),
+}
+
+
+def env_info(env_id: str) -> EnvInfo:
+    """Return the ``EnvInfo`` of ``env_id``; ValueError for an unsupported id."""
+    try:
+        return ENV_INFO[env_id]
+    except KeyError:
+        known = ", ".join(sorted(ENV_INFO))
+        raise ValueError(f"unknown environment {env_id!r}; supported: {known}") from None
+
+
+def scale_observation(env_id: str, obs: np.ndarray) -> np.ndarray:
+    """Divide observations by the env's ``obs_scale``.
+
+    Args:
+        env_id: a supported environment id.
+        obs: [..., obs_dim] observations.
+
+    Returns:
+        float32 [..., obs_dim], roughly in [-1, 1].
+    """
+    return (np.asarray(obs, dtype=np.float32) / env_info(env_id).obs_scale).astype(np.float32)
+
+
+def make_env(env_id: str, max_steps: int = DEFAULT_MAX_STEPS) -> gym.Env:
+    """Make one gymnasium env of a supported id, truncated after ``max_steps`` steps."""
+    env_info(env_id)
+    return gym.make(env_id, max_episode_steps=max_steps)
+
+
+def _draw_seed(rng: np.random.Generator) -> int:
+    return int(rng.integers(_SEED_BOUND))
+
+
+def _time_limit(env: gym.Env) -> TimeLimit:
+    wrapper = env
+    while isinstance(wrapper, gym.Wrapper):
+        if isinstance(wrapper, TimeLimit):
+            return wrapper
+        wrapper = wrapper.env
+    raise ValueError("environment has no TimeLimit wrapper")
+
+
+# ---------------------------------------------------------------------------------------------
+# Environment pool (METHOD.md section 4)
+# ---------------------------------------------------------------------------------------------
+
+
+class EnvPool:
+    """A pool of ``size`` environment states to start DDQN rollouts from.
+
+    ``sample`` picks a slot at random; ``step`` advances that slot and keeps the reached state in
+    it. When an episode ends (terminated or truncated) the slot is replaced by a fresh reset whose
+    seed is drawn from ``rng``; ``step`` still returns the real final observation. So a caller
+    running K steps from a sampled slot should stop early when an episode ends.
+
+    Every random draw (slot choice, reset seeds) comes from ``rng`` in the same order on both
+    implementations, so ``settable=True`` and ``settable=False`` give identical transitions.
+
+    Args:
+        env_id: a supported environment id.
+        size: number of slots (P_env).
+        max_steps: episode cap; a slot's step count is kept per slot.
+        rng: numpy generator for slot choice and reset seeds.
+        settable: True keeps one env and a stored state per slot (CartPole only); False keeps a
+            live env per slot; None picks True where the state is settable (CartPole).
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        size: int,
+        max_steps: int,
+        rng: np.random.Generator,
+        *,
+        settable: bool | None = None,
+    ) -> None:
+        if size < 1:
+            raise ValueError(f"pool size must be >= 1, got {size}")
+        info = env_info(env_id)
+        if settable is None:
+            settable = env_id == CARTPOLE
+        if settable and env_id != CARTPOLE:
+            raise ValueError(f"{env_id} state cannot be set; use settable=False")
+        self.env_id = env_id
+        self.size = size
+        self.max_steps = max_steps
+        self.settable = settable
+        self._rng = rng
+        self._obs = np.zeros((size, info.obs_dim), dtype=np.float32)
+        if settable:
+            self._env = make_env(env_id, max_steps)
+            self._limit = _time_limit(self._env)
+            self._states = np.zeros((size, 4), dtype=np.float64)
+            self._elapsed = np.zeros(size, dtype=np.int64)
+        else:
+            self._envs = [make_env(env_id, max_steps) for _ in range(size)]
+        for slot in range(size):
+            self._reset(slot)
+
+    def sample(self) -> tuple[int, np.ndarray]:
+        """Pick a slot uniformly at random.
+
+        Returns:
+            (slot, obs): the slot index and a copy of its current observation, float32 [obs_dim].
+        """
+        slot = int(self._rng.integers(self.size))
+        return slot, self._obs[slot].copy()
+
+    def observation(self, slot: int) -> np.ndarray:
+        """A copy of slot ``slot``'s current observation, float32 [obs_dim]."""
+        return self._obs[slot].copy()
+
+    def step(self, slot: int, action: int) -> tuple[np.ndarray, float, bool, bool]:
+        """Advance slot ``slot`` by one step; reset it if the episode ended.
+
+        Returns:
+            (obs2, reward, terminated, truncated): obs2 is the observation reached by this step
+            (float32 [obs_dim]), even when the slot has since been reset.
+        """
+        if self.settable:
+            obs2, reward, terminated, truncated = self._step_settable(slot, int(action))
+        else:
+            obs2, reward, terminated, truncated, _ = self._envs[slot].step(int(action))
+        obs2 = np.asarray(obs2, dtype=np.float32)
+        if terminated or truncated:
+            self._reset(slot)
+        else:
+            self._obs[slot] = obs2
+        return obs2.copy(), float(reward), bool(terminated), bool(truncated)
+
+    def _step_settable(self, slot: int, action: int) -> tuple[np.ndarray, float, bool, bool]:
+        core = self._env.unwrapped
+        core.state = self._states[slot].copy()
+        core.steps_beyond_terminated = None
+        self._limit._elapsed_steps = int(self._elapsed[slot])
+        obs2, reward, terminated, truncated, _ = self._env.step(action)
+        self._states[slot] = core.state
+        self._elapsed[slot] = self._limit._elapsed_steps
+        return obs2, reward, terminated, truncated
+
+    def _reset(self, slot: int) -> None:
+        seed = _draw_seed(self._rng)
+        if self.settable:
+            obs, _ = self._env.reset(seed=seed)
+            self._states[slot] = self._env.unwrapped.state
+            self._elapsed[slot] = 0
+        else:
+            obs, _ = self._envs[slot].reset(seed=seed)
+        self._obs[slot] = obs
+
+    def close(self) -> None:
+        """Close the underlying gymnasium envs."""
+        for env in [self._env] if self.settable else self._envs:
+            env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched evaluation without autoreset (METHOD.md section 5, DESIGN.md performance)
+# ---------------------------------------------------------------------------------------------
+
+
+class BatchedEnv(Protocol):
+    """``n`` episodes stepped together; a finished episode stays finished (no autoreset).
+
+    Attributes:
+        n: number of episodes.
+        alive: bool [n], True while the episode runs.
+        score: float64 [n], steps survived (CartPole) or episode return (others).
+        length: int64 [n], steps taken.
+        terminated: bool [n], True where the episode ended by termination (not by the cap).
+    """
+
+    n: int
+    alive: np.ndarray
+    score: np.ndarray
+    length: np.ndarray
+    terminated: np.ndarray
+
+    def reset(self, seeds: list[int] | np.ndarray) -> np.ndarray:
+        """Reset episode i with ``seeds[i]``; returns obs float32 [n, obs_dim]."""
+        ...
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step every episode; returns (obs [n, obs_dim] f32, reward [n] f32, done [n] bool).
+
+        Finished episodes keep their final observation, get reward 0 and stay done; their
+        actions are ignored.
+        """
+        ...
+
+    def close(self) -> None: ...
+
+
+def make_batched_env(
+    env_id: str, n: int, max_steps: int = DEFAULT_MAX_STEPS, *, native: bool = True
+) -> BatchedEnv:
+    """Make ``n`` batched episodes of ``env_id`` capped at ``max_steps`` steps.
+
+    Args:
+        env_id: a supported environment id.
+        n: number of episodes stepped together.
+        max_steps: episode cap.
+        native: for CartPole, use the numpy batched step (True) or a loop over gymnasium envs.
+    """
+    env_info(env_id)
+    if env_id == CARTPOLE and native:
+        return BatchedCartPole(n, max_steps)
+    return BatchedGymEnv(env_id, n, max_steps)
+
+
+class BatchedCartPole:
+    """CartPole-v1 for ``n`` episodes in numpy; bitwise equal to gymnasium's ``CartPoleEnv``.
+
+    The step repeats ``CartPoleEnv.step``'s expressions in the same order on float64 arrays
+    [n] (Euler integrator, the default), and a reset with seed ``s`` draws the initial state from
+    gymnasium's ``seeding.np_random(s)`` exactly as ``gym.make("CartPole-v1").reset(seed=s)``.
+    See ``BatchedEnv`` for the attributes.
+    """
+
+    def __init__(self, n: int, max_steps: int = DEFAULT_MAX_STEPS) -> None:
+        self.n = n
+        self.max_steps = max_steps
+        ref = CartPoleEnv()
+        if ref.kinematics_integrator != "euler":
+            raise ValueError("BatchedCartPole implements the Euler integrator only")
+        self._gravity = ref.gravity
+        self._masspole = ref.masspole
+        self._total_mass = ref.total_mass
+        self._length = ref.length
+        self._polemass_length = ref.polemass_length
+        self._force_mag = ref.force_mag
+        self._tau = ref.tau
+        self._theta_threshold = ref.theta_threshold_radians
+        self._x_threshold = ref.x_threshold
+        ref.close()
+        self._state = np.zeros((4, n), dtype=np.float64)  # rows: x, x_dot, theta, theta_dot
+        self.alive = np.zeros(n, dtype=bool)
+        self.terminated = np.zeros(n, dtype=bool)
+        self.length = np.zeros(n, dtype=np.int64)
+        self.score = np.zeros(n, dtype=np.float64)
+
+    def reset(self, seeds: list[int] | np.ndarray) -> np.ndarray:
+        """Reset episode i with ``seeds[i]``; returns obs float32 [n, 4]."""
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.n:
+            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
+        for i, seed in enumerate(seeds):
+            self._state[:, i] = seeding.np_random(seed)[0].uniform(-0.05, 0.05, size=(4,))
+        self.alive[:] = True
+        self.terminated[:] = False
+        self.length[:] = 0
+        self.score[:] = 0.0
+        return self._state.T.astype(np.float32)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step all episodes with actions int [n] in {0, 1}; see ``BatchedEnv.step``."""
+        actions = np.asarray(actions)
+        if actions.shape != (self.n,):
+            raise ValueError(f"expected actions of shape ({self.n},), got {actions.shape}")
+        x, x_dot, theta, theta_dot = self._state
+        force = np.where(actions == 1, self._force_mag, -self._force_mag)
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self._polemass_length * np.square(theta_dot) * sintheta) / self._total_mass
+        thetaacc = (self._gravity * sintheta - costheta * temp) / (
+            self._length * (4.0 / 3.0 - self._masspole * np.square(costheta) / self._total_mass)
+        )
+        xacc = temp - self._polemass_length * thetaacc * costheta / self._total_mass
+        new_state = np.stack(
+            (
+                x + self._tau * x_dot,
+                x_dot + self._tau * xacc,
+                theta + self._tau * theta_dot,
+                theta_dot + self._tau * thetaacc,
+            )
+        )
+        was_alive = self.alive.copy()
+        if was_alive.all():
+            self._state = new_state
+        else:
+            self._state = np.where(was_alive, new_state, self._state)
+        x, theta = new_state[0], new_state[2]
+        fell = (
+            (x < -self._x_threshold)
+            | (x > self._x_threshold)
+            | (theta < -self._theta_threshold)
+            | (theta > self._theta_threshold)
+        )
+        self.length += was_alive
+        self.terminated |= was_alive & fell
+        self.alive &= ~fell & (self.length < self.max_steps)
+        self.score = self.length.astype(np.float64)
+        reward = was_alive.astype(np.float32)
+        return self._state.T.astype(np.float32), reward, ~self.alive
+
+    def close(self) -> None:
+        """Nothing to release (kept for the ``BatchedEnv`` interface)."""
+
+
+class BatchedGymEnv:
+    """``n`` gymnasium envs stepped in a loop; finished ones are frozen (no autoreset).
+
+    Works for any supported id; used for LunarLander, whose Box2D state cannot be batched.
+    See ``BatchedEnv`` for the attributes.
+    """
+
+    def __init__(self, env_id: str, n: int, max_steps: int = DEFAULT_MAX_STEPS) -> None:
+        info = env_info(env_id)
+        self.env_id = env_id
+        self.n = n
+        self.max_steps = max_steps
+        self._envs = [make_env(env_id, max_steps) for _ in range(n)]
+        self._obs = np.zeros((n, info.obs_dim), dtype=np.float32)
+        self.alive = np.zeros(n, dtype=bool)
+        self.terminated = np.zeros(n, dtype=bool)
+        self.length = np.zeros(n, dtype=np.int64)
+        self.score = np.zeros(n, dtype=np.float64)
+
+    def reset(self, seeds: list[int] | np.ndarray) -> np.ndarray:
+        """Reset env i with ``seeds[i]``; returns obs float32 [n, obs_dim]."""
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.n:
+            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
+        for i, (env, seed) in enumerate(zip(self._envs, seeds, strict=True)):
+            self._obs[i] = env.reset(seed=seed)[0]
+        self.alive[:] = True
+        self.terminated[:] = False
+        self.length[:] = 0
+        self.score[:] = 0.0
+        return self._obs.copy()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step the running envs with actions int [n]; see ``BatchedEnv.step``."""
+        actions = np.asarray(actions)
+        if actions.shape != (self.n,):
+            raise ValueError(f"expected actions of shape ({self.n},), got {actions.shape}")
+        reward = np.zeros(self.n, dtype=np.float32)
+        for i in np.flatnonzero(self.alive):
+            obs, r, terminated, truncated, _ = self._envs[i].step(int(actions[i]))
+            self._obs[i] = obs
+            reward[i] = r
+            self.score[i] += float(r)
+            self.length[i] += 1
+            self.terminated[i] = terminated
+            self.alive[i] = not (terminated or truncated)
+        return self._obs.copy(), reward, ~self.alive
+
+    def close(self) -> None:
+        """Close the gymnasium envs."""
+        for env in self._envs:
+            env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Autoreset safety for gymnasium vector envs
+# ---------------------------------------------------------------------------------------------
+
+
+class AutoresetFilter:
+    """Marks which steps of a NEXT_STEP-autoreset gymnasium vector env are real transitions.
+
+    In NEXT_STEP mode the step after a terminated/truncated step ignores the action and returns
+    a fresh reset with reward 0: that (obs, action, reward, next_obs) is not a transition. Call
+    once per ``vector_env.step`` with its terminated/truncated flags.
+
+    Args:
+        n: number of sub-environments.
+    """
+
+    def __init__(self, n: int) -> None:
+        self._prev_done = np.zeros(n, dtype=bool)
+
+    def reset(self) -> None:
+        """Forget the previous step (call after ``vector_env.reset``)."""
+        self._prev_done[:] = False
+
+    def __call__(self, terminated: np.ndarray, truncated: np.ndarray) -> np.ndarray:
+        """Return bool [n]: True where this step is a real transition, False on autoreset."""
+        valid = ~self._prev_done
+        self._prev_done = np.logical_or(terminated, truncated)
+        return valid

@@ -1,0 +1,312 @@
+"""Control training with the elitist (mu+lambda) evolution strategy (METHOD.md section 5).
+
+The thesis's Appendices B-D. One generation, read top to bottom (:func:`evolve`):
+
+1. evaluate every individual: fitness = mean validation score over ``episodes`` episodes from
+   fresh resets (the whole population in one batched rollout);
+2. truncation selection keeps the best ``mu`` as parents (:func:`truncation_select`);
+3. shuffle the parents; each consecutive pair makes two children by layer-wise crossover, every
+   parameter tensor (with its strategy parameters) copied whole from one parent by a fair coin,
+   the second child taking the complement (:func:`layerwise_crossover`);
+4. mutate the children (:func:`mutate`); the next population is parents + children (lambda = mu,
+   population 2 * mu). Parents survive unchanged and are re-evaluated next generation on new
+   episode seeds: fitness is noisy, so an individual keeps its place only while it keeps scoring.
+
+Every individual carries one mutation step size ``sigma_j`` and one mutation probability ``p_j``
+per parameter tensor ``j``. Mutation picks ``round(tensor_fraction * n)`` tensors (at least one)
+and, for each, updates its strategy parameters, then adds ``N(0, sigma_j)`` to the entries
+where ``U < p_j``. Two update rules (``ESSpec.rule``):
+
+- ``"lognormal"`` (default, METHOD.md): Schwefel's self-adaptation,
+  ``sigma_j <- sigma_j * exp(tau' * N(0,1) + tau * N_j(0,1))`` with one shared draw per
+  individual and one per tensor; ``p_j`` the same way (its own draws), clamped to [0, 1]. The
+  learning rates are the standard values ``tau' = 1 / sqrt(2 n)``, ``tau = 1 / sqrt(2 sqrt(n))``
+  with ``n`` the number of strategy parameters of each kind, i.e. the number of tensors. The new
+  ``sigma_j`` and ``p_j`` are used for the mutation they come with.
+- ``"literal"``: the thesis's Appendix B listing as written: the entry mask is drawn with the old
+  ``p_j``; ``sigma_j <- sigma_j * exp(tau * N_j(0,1))`` (no shared draw); and
+  ``p_j <- clamp(p_j + exp(tau * N_j(0,1)), 0, 1)``. The addition is the listing's slip (eq. 9
+  multiplies): ``exp(.)`` is positive with median 1, so ``p_j`` never decreases, a single update
+  of a tensor sets ``p_j = 1`` more often than not, and from then on that tensor has every entry
+  mutated. Kept as an option so the paper's reading can be tried.
+
+The ES core knows parameters and fitness only: :func:`evolve` takes a batched
+``fitness_fn(params [P, ...]) -> [P]``. :func:`train_es` supplies the one that meets the
+environment (:func:`ncactl.evaluate.run_episodes`) and records the run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ncactl import records
+from ncactl.envs import env_info
+from ncactl.evaluate import run_episodes
+from ncactl.nca import NCA, Params
+from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
+from ncactl.specs import ESSpec, RunSpec
+
+FitnessFn = Callable[[Params], "Tensor | np.ndarray"]
+"""Batched fitness: population parameters (tensors [P, ...]) -> fitness [P], higher is better."""
+
+
+@dataclass
+class ESResult:
+    """What an ES run returns (the same fields as DDQN's ``ControlResult``).
+
+    ``state`` and ``best_state`` are both the best individual of the last generation; the curve
+    holds the best fitness of every generation (step = generation index, 0 = the initial
+    population); ``evals`` rows ``(generation, episode, env_seed, score, length)`` are the best
+    individual's episodes; ``nonfinite_replaced`` counts individuals dropped for non-finite
+    parameters.
+    """
+
+    state: dict[str, Tensor]
+    best_state: dict[str, Tensor]
+    curve_steps: list[int] = field(default_factory=list)
+    curve_scores: list[float] = field(default_factory=list)
+    evals: list[tuple[int, int, int, float, int]] = field(default_factory=list)
+    nonfinite_replaced: int = 0
+    wall_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Population:
+    """P individuals: parameters and per-tensor strategy parameters.
+
+    Attributes:
+        params: tensors [P, ...]; column j of ``sigma`` / ``p`` belongs to ``list(params)[j]``.
+        sigma: [P, n_tensors] mutation step sizes (> 0).
+        p: [P, n_tensors] mutation probabilities in [0, 1].
+    """
+
+    params: Params
+    sigma: Tensor
+    p: Tensor
+
+    def __post_init__(self) -> None:
+        size, n = len(self), len(self.params)
+        if self.sigma.shape != (size, n) or self.p.shape != (size, n):
+            raise ValueError(f"sigma and p must be [{size}, {n}], got {tuple(self.sigma.shape)}, "
+                             f"{tuple(self.p.shape)}")
+
+    def __len__(self) -> int:
+        return next(iter(self.params.values())).shape[0]
+
+    def take(self, index: Tensor) -> Population:
+        """The individuals at ``index`` (long [K]), in that order."""
+        return Population({k: v[index] for k, v in self.params.items()}, self.sigma[index], self.p[index])
+
+    def individual(self, i: int) -> dict[str, Tensor]:
+        """Individual ``i``'s weights without the population dimension (cloned)."""
+        return {k: v[i].clone() for k, v in self.params.items()}
+
+    @staticmethod
+    def concat(first: Population, second: Population) -> Population:
+        return Population({k: torch.cat([v, second.params[k]]) for k, v in first.params.items()},
+                          torch.cat([first.sigma, second.sigma]), torch.cat([first.p, second.p]))
+
+
+def initial_population(state: dict[str, Tensor], size: int, spec: ESSpec) -> Population:
+    """``size`` identical copies of one NCA's weights, sigma = sigma0 and p = p0 everywhere."""
+    params = {k: v.detach().unsqueeze(0).repeat(size, *([1] * v.dim())) for k, v in state.items()}
+    n = len(params)
+    return Population(params, torch.full((size, n), spec.sigma0), torch.full((size, n), spec.p0))
+
+
+# ----------------------------------------------------------------------------- operators
+
+def truncation_select(fitness: Tensor | np.ndarray, mu: int) -> Tensor:
+    """Indices of the ``mu`` fittest, best first; ties keep population order (stable sort).
+
+    Args:
+        fitness: [P]; NaN counts as -inf.
+    Returns:
+        long [mu].
+    """
+    fitness = torch.as_tensor(fitness, dtype=torch.float64).nan_to_num(nan=-math.inf)
+    return torch.argsort(-fitness, stable=True)[:mu]
+
+
+def layerwise_crossover(parent_a: Population, parent_b: Population,
+                        generator: torch.Generator) -> tuple[Population, Population]:
+    """Two children per parent pair: each tensor (and its sigma, p) whole from a or b.
+
+    A fair coin per pair and tensor decides child 1's source; child 2 takes the other parent's
+    tensor, so the pair of children holds every tensor of both parents exactly once.
+
+    Args:
+        parent_a, parent_b: K pairs (row k of each is pair k).
+    Returns:
+        (child_1, child_2), K individuals each.
+    """
+    coin = torch.rand(parent_a.sigma.shape, generator=generator) < 0.5  # [K, n]: True = from a
+
+    def pick(a: Tensor, b: Tensor, from_a: Tensor) -> Tensor:
+        return torch.where(from_a.view(-1, *([1] * (a.dim() - 1))), a, b)
+
+    def child(from_a: Tensor) -> Population:
+        params = {k: pick(v, parent_b.params[k], from_a[:, j]) for j, (k, v) in enumerate(parent_a.params.items())}
+        return Population(params, torch.where(from_a, parent_a.sigma, parent_b.sigma),
+                          torch.where(from_a, parent_a.p, parent_b.p))
+
+    return child(coin), child(~coin)
+
+
+def learning_rates(n_tensors: int) -> tuple[float, float]:
+    """Schwefel's (tau', tau) = (1 / sqrt(2 n), 1 / sqrt(2 sqrt(n))) for n strategy parameters."""
+    return 1.0 / math.sqrt(2.0 * n_tensors), 1.0 / math.sqrt(2.0 * math.sqrt(n_tensors))
+
+
+def chosen_tensors(size: int, n_tensors: int, fraction: float, generator: torch.Generator) -> Tensor:
+    """Which tensors each individual mutates: ``round(fraction * n)`` of them, at least one.
+
+    Returns:
+        bool [size, n_tensors], the same number of True per row, uniformly placed.
+    """
+    k = max(1, round(fraction * n_tensors))
+    order = torch.rand(size, n_tensors, generator=generator).argsort(dim=1)
+    return torch.zeros(size, n_tensors, dtype=torch.bool).scatter(1, order[:, :k], True)
+
+
+def mutate(population: Population, spec: ESSpec, generator: torch.Generator) -> Population:
+    """Self-adaptive per-tensor mutation of every individual (rule: ``spec.rule``, see module doc).
+
+    Tensors not chosen keep their values, sigma and p bit for bit.
+
+    Args:
+        population: K individuals (tensors [K, ...], sigma / p [K, n]).
+    Returns:
+        the K mutated individuals.
+    """
+    size, n = population.sigma.shape
+    chosen = chosen_tensors(size, n, spec.tensor_fraction, generator)
+    tau_shared, tau = learning_rates(n)
+    sigma, p = population.sigma, population.p
+    if spec.rule == "lognormal":
+        def lognormal(values: Tensor) -> Tensor:
+            shared = torch.randn(size, 1, generator=generator)
+            own = torch.randn(size, n, generator=generator)
+            return values * torch.exp(tau_shared * shared + tau * own)
+
+        new_sigma = lognormal(sigma)
+        new_p = lognormal(p).clamp(0.0, 1.0)
+        mask_p = new_p
+    else:  # "literal": Appendix B as written
+        new_sigma = sigma * torch.exp(tau * torch.randn(size, n, generator=generator))
+        new_p = (p + torch.exp(tau * torch.randn(size, n, generator=generator))).clamp(0.0, 1.0)
+        mask_p = p
+    new_sigma = torch.where(chosen, new_sigma, sigma)
+    new_p = torch.where(chosen, new_p, p)
+    params = {}
+    for j, (name, values) in enumerate(population.params.items()):
+        shape = (-1, *([1] * (values.dim() - 1)))
+        entries = torch.rand(values.shape, generator=generator) < mask_p[:, j].view(shape)
+        noise = torch.randn(values.shape, generator=generator) * new_sigma[:, j].view(shape)
+        params[name] = torch.where(entries & chosen[:, j].view(shape), values + noise, values)
+    return Population(params, new_sigma, new_p)
+
+
+def next_generation(population: Population, fitness: Tensor | np.ndarray, spec: ESSpec,
+                    generator: torch.Generator) -> Population:
+    """Select ``mu`` parents, shuffle, breed ``mu`` children; return parents + children.
+
+    Args:
+        population: P individuals; fitness: [P], higher is better.
+    Returns:
+        2 * mu individuals: the (shuffled) parents first, then the mutated children.
+    """
+    parents = population.take(truncation_select(fitness, spec.mu))
+    parents = parents.take(torch.randperm(spec.mu, generator=generator))
+    first, second = torch.arange(0, spec.mu, 2), torch.arange(1, spec.mu, 2)
+    child_1, child_2 = layerwise_crossover(parents.take(first), parents.take(second), generator)
+    children = mutate(Population.concat(child_1, child_2), spec, generator)
+    return Population.concat(parents, children)
+
+
+def finite_individuals(population: Population) -> Tensor:
+    """bool [P]: the individuals whose every parameter is finite."""
+    finite = torch.ones(len(population), dtype=torch.bool)
+    for values in population.params.values():
+        finite &= torch.isfinite(values).flatten(1).all(dim=1)
+    return finite
+
+
+def evolve(population: Population, fitness_fn: FitnessFn, spec: ESSpec,
+           generator: torch.Generator) -> Iterator[tuple[int, Population, Tensor]]:
+    """Run ``spec.generations`` generations; yield each evaluated one.
+
+    Yields ``(generation, population, fitness [P] float64)`` after evaluating each generation
+    (0 = the given population) and breeds the next one unless it was the last. An individual
+    with non-finite parameters gets fitness -inf, so it is never selected.
+
+    Raises:
+        records.TrainingDiverged: every individual of a generation is non-finite.
+    """
+    for generation in range(spec.generations):
+        finite = finite_individuals(population)
+        if not finite.any():
+            raise records.TrainingDiverged(f"every ES individual is non-finite at generation {generation}")
+        fitness = torch.as_tensor(fitness_fn(population.params), dtype=torch.float64).clone()
+        fitness[~finite] = -math.inf
+        yield generation, population, fitness
+        if generation + 1 < spec.generations:
+            population = next_generation(population, fitness, spec, generator)
+
+
+# ----------------------------------------------------------------------------- control training
+
+def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
+             log: records.Log = records.no_log,
+             progress: records.Progress = records.no_progress) -> ESResult:
+    """Evolve a population of copies of a pre-trained NCA; return the best individual.
+
+    Fitness is the mean validation score over ``spec.es.episodes`` episodes from fresh resets
+    and fresh lattices, up to ``spec.env.max_steps`` steps. Every individual of a generation
+    sees the same reset seeds (drawn from the "eval" stream), so differences in fitness come from
+    the weights, not from easier start states; lattices and fire masks are still each
+    individual's own draws. Each generation logs ES_BEST, ES_MEAN, ES_SIGMA, ES_P and
+    VALIDATION_SCORE (= the best fitness) at step = generation index.
+    """
+    es, info, started = spec.es, env_info(spec.env.id), time.time()
+    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
+    nca.params.load_state_dict(initial_state)
+    start = initial_population({k: v.detach() for k, v in nca.params.items()}, 2 * es.mu, es)
+    eval_rng, eval_gen = numpy_rng(seed, "eval"), torch_generator(seed, "eval")
+    last: dict = {}
+
+    def fitness_fn(params: Params) -> np.ndarray:
+        size = next(iter(params.values())).shape[0]
+        seeds = episode_seeds(eval_rng, es.episodes, evaluation=True)
+        episodes = run_episodes(params, nca, spec.env.id, np.repeat(seeds[:, None], size, axis=1),
+                                spec.env.max_steps, eval_gen)
+        last.update(seeds=seeds, episodes=episodes)
+        return episodes.score.mean(axis=0)
+
+    result = ESResult(state={}, best_state={})
+    for generation, population, fitness in evolve(start, fitness_fn, es, torch_generator(seed, "mutation")):
+        best = int(truncation_select(fitness, 1)[0])
+        best_fitness = float(fitness[best])
+        episodes, seeds = last["episodes"], last["seeds"]
+        result.curve_steps.append(generation)
+        result.curve_scores.append(best_fitness)
+        result.evals.extend((generation, e, int(seeds[e]), float(episodes.score[e, best]),
+                             int(episodes.length[e, best])) for e in range(es.episodes))
+        result.nonfinite_replaced += int((~finite_individuals(population)).sum())
+        log(generation, {records.ES_BEST: best_fitness,
+                         records.ES_MEAN: float(fitness[torch.isfinite(fitness)].mean()),
+                         records.ES_SIGMA: float(population.sigma.mean()),
+                         records.ES_P: float(population.p.mean()),
+                         records.VALIDATION_SCORE: best_fitness})
+        progress(generation + 1, es.generations)
+        result.state = population.individual(best)
+    result.best_state = {k: v.clone() for k, v in result.state.items()}
+    result.wall_s = time.time() - started
+    return result

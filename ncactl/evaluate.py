@@ -1,0 +1,143 @@
+"""Where the NCA meets the environment: batched episodes, robustness conditions, run metrics.
+
+Validation (METHOD.md section 4): greedy policy from a fresh reset, a fresh random lattice that
+persists through the episode, up to ``max_steps`` steps. Many episodes and many parameter sets
+(an ES population) run in one batched computation: lattices ``[E, P, C, H, W]`` against
+``E * P`` batched environments.
+
+Robustness conditions (Variengien et al., "Towards self-organized control", robustness study):
+
+- ``clean``: as validation.
+- ``noisy-update``: every NCA update gets ``0.01 * U(-1, 1)`` noise before the fire mask (their
+  ``add_noise``).
+- ``damage``: every ``DAMAGE_PERIOD`` environment steps a random disc (radius 0.3-0.4 of the
+  half-size, their ``damage_grids``) of the lattice is overwritten with U(-1, 1) noise.
+- ``delete-input:<i>``: observation i's input cell(s) are silenced (the value 0 is written).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ncactl.envs import env_info, make_batched_env, scale_observation
+from ncactl.nca import NCA, Params, random_lattices, run_env_step
+
+DAMAGE_PERIOD = 50
+
+
+@dataclass(frozen=True)
+class Condition:
+    name: str = "clean"
+    deleted_input: int | None = None
+
+    @staticmethod
+    def parse(text: str, n_obs: int) -> Condition:
+        if text in ("clean", "noisy-update", "damage"):
+            return Condition(text)
+        if text.startswith("delete-input:"):
+            index = text.split(":", 1)[1]
+            if not index.isdigit() or int(index) >= n_obs:
+                raise ValueError(f"delete-input needs an observation index in 0..{n_obs - 1}, got {index!r}")
+            return Condition("delete-input", int(index))
+        raise ValueError(f"unknown condition {text!r}; use clean, noisy-update, damage or delete-input:<i>")
+
+
+@dataclass
+class Episodes:
+    """Scores of E episodes for P parameter sets: score / length float/int [E, P]."""
+
+    score: np.ndarray
+    length: np.ndarray
+    frames: list | None = None
+
+
+def damage_mask(batch: int, height: int, width: int, generator: torch.Generator) -> Tensor:
+    """A random disc per lattice (centre U[-0.5, 0.5]^2, radius U[0.3, 0.4], lattice in [-1, 1]^2).
+
+    Returns:
+        bool [batch, 1, 1, H, W].
+    """
+    rows = torch.linspace(-1, 1, height).view(1, height, 1)
+    cols = torch.linspace(-1, 1, width).view(1, 1, width)
+    centre = torch.rand(batch, 2, generator=generator) - 0.5
+    radius = 0.3 + 0.1 * torch.rand(batch, generator=generator)
+    distance = (rows - centre[:, 0, None, None]) ** 2 + (cols - centre[:, 1, None, None]) ** 2
+    return (distance <= radius[:, None, None] ** 2).view(batch, 1, 1, height, width)
+
+
+@torch.no_grad()
+def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_steps: int,
+                 generator: torch.Generator, condition: Condition = Condition(),
+                 record_frames: bool = False) -> Episodes:
+    """Greedy episodes for P parameter sets at once.
+
+    Args:
+        params: population parameters, tensors [P, ...].
+        seeds: int [E, P] reset seeds (episode e of member p).
+        generator: lattice-init, fire-mask and condition stream.
+        record_frames: keep the lattice after every env step (episode 0, member 0).
+    Returns:
+        Episodes with score and length [E, P].
+    """
+    episodes, members = seeds.shape
+    env = make_batched_env(env_id, episodes * members, max_steps)
+    obs = env.reset(seeds.reshape(-1))
+    x = random_lattices(episodes * members, nca.spec, generator).view(episodes, members, *nca.spec_shape())
+    frames = [] if record_frames else None
+    for t in range(max_steps):
+        scaled = torch.from_numpy(scale_observation(env_id, obs)).view(episodes, members, -1)
+        if condition.deleted_input is not None:
+            scaled[..., condition.deleted_input] = 0.0
+        noise = 0.01 if condition.name == "noisy-update" else 0.0
+        x, q = run_env_step(params, x, scaled, nca, generator, update_noise=noise)
+        x = apply_condition(x, condition, t, generator)
+        if frames is not None:
+            frames.append(x[0, 0].clone())
+        obs, _, done = env.step(q.argmax(dim=-1).reshape(-1).numpy())
+        if done.all():
+            break
+    score = env.score.reshape(episodes, members).copy()
+    length = env.length.reshape(episodes, members).copy()
+    env.close()
+    return Episodes(score, length, frames)
+
+
+def apply_condition(x: Tensor, condition: Condition, t: int, generator: torch.Generator) -> Tensor:
+    """Perturb lattices [E, P, C, H, W] after environment step ``t`` as the condition says."""
+    if condition.name == "damage" and (t + 1) % DAMAGE_PERIOD == 0:
+        e, p, c, h, w = x.shape
+        disc = damage_mask(e * p, h, w, generator).view(e, p, 1, h, w)
+        noise = torch.rand(x.shape, generator=generator) * 2 - 1
+        return torch.where(disc, noise, x)
+    return x
+
+
+def curve_metrics(steps: np.ndarray, scores: np.ndarray, env_id: str) -> dict[str, float | bool]:
+    """Per-run metrics of a validation curve (METHOD.md section 7).
+
+    Args:
+        steps: [V] optimisation steps / generations of the validation points.
+        scores: [V] mean validation score at each point.
+    Returns:
+        max_score, mean_score (over the whole curve), first_above_low / first_above_high (step,
+        NaN if never), propensity (ever above the low threshold), success (above the high one;
+        LunarLander: a point whose mean over its episodes holds above 200).
+    """
+    info = env_info(env_id)
+    if len(scores) == 0:
+        return {"max_score": math.nan, "mean_score": math.nan, "first_above_low": math.nan,
+                "first_above_high": math.nan, "propensity": False, "success": False}
+    above_low, above_high = scores > info.success_low, scores > info.success_high
+    return {
+        "max_score": float(scores.max()),
+        "mean_score": float(scores.mean()),
+        "first_above_low": float(steps[above_low.argmax()]) if above_low.any() else math.nan,
+        "first_above_high": float(steps[above_high.argmax()]) if above_high.any() else math.nan,
+        "propensity": bool(above_low.any()),
+        "success": bool(above_high.any()),
+    }

@@ -1,0 +1,74 @@
+"""``ncactl evaluate``: run a stored controller under a robustness condition, store the scores."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from ncactl.envs import env_info
+from ncactl.evaluate import Condition, run_episodes
+from ncactl.nca import NCA
+from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
+from ncactl.specs import RunSpec
+from ncactl.store import Store, StoreError, load_model_bytes, read_run, write_parquet
+
+
+def find_run(store: Store, run: str) -> Path:
+    """A run folder from a path or a run id."""
+    folder = Path(run)
+    if folder.is_dir():
+        return folder
+    for candidate in store.run_folders():
+        manifest = store.manifest(candidate)
+        if manifest and manifest.get("run_id") == run:
+            return candidate
+    raise StoreError(f"no run folder or run id {run!r} (looked in {store.runs})")
+
+
+def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]:
+    data = read_run(folder)
+    if data["manifest"].get("status") != "done":
+        raise StoreError(f"{folder} is a failed run: {data['manifest'].get('reason', '')}")
+    try:
+        payload = torch.load(load_model_bytes(folder), weights_only=True)
+        spec = RunSpec.model_validate(payload["spec"])
+        state = payload["best_state" if weights == "best" and "best_state" in payload else "state"]
+    except (RuntimeError, KeyError, ValueError) as error:
+        raise StoreError(f"{folder / 'model.pt'} is corrupt: {error}") from None
+    info = env_info(spec.env.id)
+    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch.Generator().manual_seed(0))
+    nca.params.load_state_dict(state)
+    return spec, nca
+
+
+def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condition: str, weights: str,
+                 gif: Path | None, seed: int) -> pd.DataFrame:
+    """Evaluate; append rows to ``robustness.parquet`` in the run folder; return a summary table."""
+    folder = find_run(store, run)
+    spec, nca = load_controller(folder, weights)
+    parsed = Condition.parse(condition, nca.n_obs)
+    seeds = episode_seeds(numpy_rng(seed, "eval"), episodes, evaluation=True)
+    with torch.no_grad():
+        result = run_episodes(nca.stacked(), nca, spec.env.id, seeds.reshape(-1, 1), max_steps,
+                              torch_generator(seed, "eval"), parsed)
+    rows = pd.DataFrame({"condition": condition, "weights": weights, "episode": np.arange(episodes),
+                         "env_seed": seeds, "score": result.score[:, 0].astype(float),
+                         "length": result.length[:, 0].astype(np.int64), "max_steps": max_steps})
+    path = folder / "robustness.parquet"
+    if path.is_file():
+        old = pd.read_parquet(path)
+        old = old[(old["condition"] != condition) | (old["weights"] != weights)]
+        rows = pd.concat([old, rows], ignore_index=True)
+    write_parquet(rows, path)
+    if gif is not None:
+        from ncactl.animation import write_gif
+
+        write_gif(spec, nca, gif, int(seeds[0]), max_steps, torch_generator(seed, "eval"), parsed)
+    mine = rows[(rows["condition"] == condition) & (rows["weights"] == weights)]
+    return pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
+                          "min": mine["score"].min(), "max": mine["score"].max(),
+                          f"> {env_info(spec.env.id).success_high:g}":
+                              int((mine["score"] > env_info(spec.env.id).success_high).sum())}])

@@ -1,0 +1,399 @@
+"""The neural cellular automaton: shared core, old and new architectures, I/O cells, lattice pool.
+
+METHOD.md sections 1-2. A lattice of H x W cells with C float channels is updated residually and
+synchronously, ``x <- x + m * f(perceive(x))``, with a per-cell Bernoulli fire mask ``m`` and a
+zero-initialised last layer, so a fresh NCA is the identity. Channels 0..C-2 carry information;
+the last channel is the output channel, read at the output cells.
+
+The forward pass is written once, as functions of a parameter dict whose tensors carry a leading
+*population* dimension P (P = 1 for a single NCA). Every layer is a grouped convolution with
+``groups=P``, so a whole ES population, each with its own weights, steps in one call. Lattices
+of a population are laid out ``[B, P, C, H, W]``: B lattices (episodes, lattice configurations)
+for each of the P parameter sets.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ncactl.specs import NCASpec
+
+Params = dict[str, Tensor]
+
+
+# ----------------------------------------------------------------------------- shapes and sizes
+
+def _layer_shapes(spec: NCASpec, n_slots: int, perception_width: int, hidden_width: int) -> dict[str, tuple]:
+    """Shapes of every trainable tensor of one NCA (no population dimension)."""
+    c = spec.channels
+    info = c - 1
+    shapes: dict[str, tuple] = {}
+    if spec.perception == "learned":
+        shapes["perceive_w"] = (perception_width, c, 3, 3)
+        shapes["perceive_b"] = (perception_width,)
+        perceived = perception_width
+    else:
+        perceived = 4 * c
+    shapes["hidden_w"] = (hidden_width, perceived)
+    shapes["hidden_b"] = (hidden_width,)
+    written = info if spec.post_process else c
+    shapes["update_w"] = (written, hidden_width)
+    shapes["update_b"] = (written,)
+    if spec.pre_process:
+        e = spec.pre_process_width
+        shapes.update(pre_w1=(n_slots, 1, e), pre_b1=(n_slots, e), pre_w2=(n_slots, e, e),
+                      pre_b2=(n_slots, e), pre_w3=(n_slots, e, info), pre_b3=(n_slots, info))
+    if spec.post_process:
+        squeezed = max(1, info // spec.attention_reduction)
+        shapes.update(squeeze_w=(squeezed, info), squeeze_b=(squeezed,), expand_w=(info, squeezed),
+                      expand_b=(info,), readout_w=(1, info), readout_b=(1,))
+    return shapes
+
+
+def _count(shapes: dict[str, tuple]) -> int:
+    return sum(math.prod(shape) for shape in shapes.values())
+
+
+def core_widths(spec: NCASpec, n_slots: int) -> tuple[int, int]:
+    """Perception and hidden widths, widened when a part is off to match the full new model's size.
+
+    The thesis insists that differences between variants must not come from model size: with
+    ``match_parameters`` the core of a variant without pre- or post-process grows by the same
+    number of units in both layers until it is as large as the full new architecture.
+    """
+    base = (spec.perception_width, spec.hidden_width)
+    if not spec.match_parameters or (spec.pre_process and spec.post_process):
+        return base
+    full = spec.model_copy(update=dict(pre_process=True, post_process=True))
+    target = _count(_layer_shapes(full, n_slots, *base))
+    best, best_gap = base, abs(_count(_layer_shapes(spec, n_slots, *base)) - target)
+    for extra in range(1, 4 * max(base)):
+        widths = (base[0] + extra, base[1] + extra)
+        count = _count(_layer_shapes(spec, n_slots, *widths))
+        if abs(count - target) < best_gap:
+            best, best_gap = widths, abs(count - target)
+        if count > target:
+            break
+    return best
+
+
+def parameter_count(spec: NCASpec, n_slots: int) -> int:
+    """Number of trainable parameters of an NCA with ``n_slots`` observation slots."""
+    return _count(_layer_shapes(spec, n_slots, *core_widths(spec, n_slots)))
+
+
+# ----------------------------------------------------------------------------- I/O cells
+
+def io_cells(spec: NCASpec, n_obs: int, n_actions: int) -> tuple[Tensor, Tensor]:
+    """Fixed input and output cell positions of a control task.
+
+    Input cells are spread evenly along the ring one cell in from the border (``input_repeat``
+    cells per observation, consecutive cells belonging to one observation spread apart); output
+    cells sit on a small circle around the centre, the first action on the left.
+
+    Returns:
+        inputs: long [n_obs * input_repeat, 2] (row, col); cell k feeds observation k % n_obs.
+        outputs: long [n_actions, 2] (row, col); cell a gives the Q-value of action a.
+    """
+    h, w = spec.height, spec.width
+    ring = ([(1, c) for c in range(1, w - 1)] + [(r, w - 2) for r in range(2, h - 1)]
+            + [(h - 2, c) for c in range(w - 3, 0, -1)] + [(r, 1) for r in range(h - 3, 1, -1)])
+    n_in = n_obs * spec.input_repeat
+    if n_in > len(ring):
+        raise ValueError(f"a {h}x{w} lattice has room for {len(ring)} input cells, {n_in} needed")
+    inputs = [ring[(k * len(ring)) // n_in] for k in range(n_in)]
+    centre_r, centre_c = (h - 1) / 2, (w - 1) / 2
+    radius = max(1.5, min(h, w) / 5)
+    outputs = []
+    for a in range(n_actions):
+        angle = math.pi + 2 * math.pi * a / n_actions
+        cell = (math.floor(centre_r - radius * math.sin(angle) + 0.5),
+                math.floor(centre_c + radius * math.cos(angle) + 0.5))
+        outputs.append(cell)
+    if len(set(outputs)) < n_actions or set(outputs) & set(inputs):
+        raise ValueError(f"a {h}x{w} lattice is too small for {n_actions} distinct output cells")
+    return torch.tensor(inputs, dtype=torch.long), torch.tensor(outputs, dtype=torch.long)
+
+
+def flat_index(cells: Tensor, width: int) -> Tensor:
+    """(row, col) pairs [..., 2] -> flat positions [...] of an H x W lattice."""
+    return cells[..., 0] * width + cells[..., 1]
+
+
+# ----------------------------------------------------------------------------- parameters
+
+def init_params(spec: NCASpec, n_slots: int, generator: torch.Generator) -> Params:
+    """Fresh parameters of one NCA: U(+-1/sqrt(fan_in)), last layers (update, readout) zero."""
+    shapes = _layer_shapes(spec, n_slots, *core_widths(spec, n_slots))
+    params = {}
+    for name, shape in shapes.items():
+        if name.startswith(("update_", "readout_")):
+            params[name] = torch.zeros(shape)
+            continue
+        weight = shapes[name.replace("_b", "_w")]
+        fan_in = math.prod(weight[1:]) if not name.startswith("pre_") else weight[1]
+        bound = 1.0 / math.sqrt(fan_in)
+        params[name] = (torch.rand(shape, generator=generator) * 2 - 1) * bound
+    return params
+
+
+def _sobel_bank(channels: int) -> Tensor:
+    """Fixed identity, Sobel-x, Sobel-y and Laplacian filters per channel: [4C, 1, 3, 3]."""
+    identity = torch.zeros(3, 3)
+    identity[1, 1] = 1.0
+    sobel_x = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
+    laplace = torch.tensor([[1.0, 2.0, 1.0], [2.0, -12.0, 2.0], [1.0, 2.0, 1.0]]) / 16
+    bank = torch.stack([identity, sobel_x, sobel_x.T, laplace])
+    return bank.repeat(channels, 1, 1).unsqueeze(1)
+
+
+class NCA(nn.Module):
+    """One NCA's trainable parameters plus its architecture spec and I/O cells.
+
+    The forward computation lives in :func:`run_env_step` / :func:`run_steps`; this module only
+    owns the parameters (``stacked()`` gives them with a population dimension of 1).
+    """
+
+    def __init__(self, spec: NCASpec, n_obs: int, n_actions: int, generator: torch.Generator):
+        super().__init__()
+        self.spec = spec
+        self.n_obs = n_obs
+        self.n_actions = n_actions
+        inputs, outputs = io_cells(spec, n_obs, n_actions)
+        self.register_buffer("input_cells", inputs, persistent=False)
+        self.register_buffer("output_cells", outputs, persistent=False)
+        self.params = nn.ParameterDict(
+            {k: nn.Parameter(v) for k, v in init_params(spec, n_obs, generator).items()})
+
+    def stacked(self) -> Params:
+        """Parameters with a leading population dimension of 1 (gradients flow through)."""
+        return {name: p.unsqueeze(0) for name, p in self.params.items()}
+
+    def spec_shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of this NCA's lattice."""
+        return self.spec.channels, self.spec.height, self.spec.width
+
+    def n_parameters(self) -> int:
+        return sum(p.numel() for p in self.params.values())
+
+
+def stack_params(members: list[Params]) -> Params:
+    """Stack P single-NCA parameter dicts into one population dict (tensors [P, ...])."""
+    return {name: torch.stack([m[name] for m in members]) for name in members[0]}
+
+
+# ----------------------------------------------------------------------------- forward
+
+def _pointwise(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """Per-cell linear layer for every population member.
+
+    Args:
+        y: [B, P*I, H, W]; weight: [P, O, I]; bias: [P, O].
+    Returns:
+        [B, P*O, H, W].
+    """
+    p, o, i = weight.shape
+    return F.conv2d(y, weight.reshape(p * o, i, 1, 1), bias.reshape(p * o), groups=p)
+
+
+def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
+    """f(perceive(x)) for every lattice and population member.
+
+    Args:
+        x: [B, P, C, H, W].
+    Returns:
+        dx: [B, P, C_w, H, W] with C_w = C - 1 (post-process on) or C.
+    """
+    b, p, c, h, w = x.shape
+    flat = x.reshape(b, p * c, h, w)
+    if spec.boundary == "circular":
+        flat, padding = F.pad(flat, (1, 1, 1, 1), mode="circular"), 0
+    else:
+        padding = 1
+    if spec.perception == "learned":
+        kernel = params["perceive_w"]
+        perceived = F.relu(F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3),
+                                    params["perceive_b"].reshape(-1), padding=padding, groups=p))
+    else:
+        bank = _sobel_bank(c).to(x.dtype).repeat(p, 1, 1, 1)
+        perceived = F.conv2d(flat, bank, padding=padding, groups=p * c)
+    hidden = F.relu(_pointwise(perceived, params["hidden_w"], params["hidden_b"]))
+    delta = _pointwise(hidden, params["update_w"], params["update_b"])
+    return delta.reshape(b, p, -1, h, w)
+
+
+def post_process(params: Params, x: Tensor) -> Tensor:
+    """Per-cell channel attention over channels 0..C-2, then a 1x1 conv to the output channel.
+
+    Args:
+        x: [B, P, C, H, W].
+    Returns:
+        the new output channel, [B, P, 1, H, W].
+    """
+    b, p, c, h, w = x.shape
+    info = x[:, :, :-1].reshape(b, p * (c - 1), h, w)
+    squeezed = F.relu(_pointwise(info, params["squeeze_w"], params["squeeze_b"]))
+    gate = torch.sigmoid(_pointwise(squeezed, params["expand_w"], params["expand_b"]))
+    out = _pointwise(info * gate, params["readout_w"], params["readout_b"])
+    return out.reshape(b, p, 1, h, w)
+
+
+def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor) -> Tensor:
+    """What each input cell holds in channels 0..C-2.
+
+    New architecture: the slot's pre-process MLP (1 -> e -> e -> C-1) of the cell's scalar.
+    Old architecture: the raw scalar in channel 0 and 1 (an input marker) in channels 1..C-2.
+
+    Args:
+        values: [B, P, K] scalar per input cell; slots: long [K], the observation slot of each cell.
+    Returns:
+        [B, P, K, C-1].
+    """
+    if not spec.pre_process:
+        marker = torch.ones(*values.shape, spec.channels - 2, dtype=values.dtype)
+        return torch.cat([values.unsqueeze(-1), marker], dim=-1)
+    w1, b1 = params["pre_w1"][:, slots], params["pre_b1"][:, slots]  # [P, K, 1, e], [P, K, e]
+    h1 = F.relu(values.unsqueeze(-1) * w1[:, :, 0].unsqueeze(0) + b1.unsqueeze(0))
+    h2 = F.relu(torch.einsum("bpke,pkef->bpkf", h1, params["pre_w2"][:, slots]) + params["pre_b2"][:, slots])
+    return torch.einsum("bpke,pkef->bpkf", h2, params["pre_w3"][:, slots]) + params["pre_b3"][:, slots]
+
+
+def clamp_inputs(x: Tensor, vectors: Tensor, positions: Tensor) -> tuple[Tensor, Tensor]:
+    """Precompute the (keep, write) pair that clamps input cells: ``x * keep + write``.
+
+    Args:
+        x: [B, P, C, H, W]; vectors: [B, P, K, C-1]; positions: long [K] or [B, K] flat cells.
+    Returns:
+        keep: [B, 1, C, H*W] (0 on channels 0..C-2 of input cells); write: [B, P, C, H*W].
+    """
+    b, p, c, h, w = x.shape
+    if positions.dim() == 1:
+        positions = positions.expand(b, -1)
+    keep_info = torch.ones(b, 1, c - 1, h * w, dtype=x.dtype)
+    keep_info = keep_info.scatter(3, positions[:, None, None, :].expand(b, 1, c - 1, -1), 0.0)
+    keep = torch.cat([keep_info, torch.ones(b, 1, 1, h * w, dtype=x.dtype)], dim=2)
+    index = positions[:, None, None, :].expand(b, p, c - 1, -1)
+    write_info = torch.zeros(b, p, c - 1, h * w, dtype=x.dtype).scatter(3, index, vectors.transpose(2, 3))
+    write = torch.cat([write_info, torch.zeros(b, p, 1, h * w, dtype=x.dtype)], dim=2)
+    return keep, write
+
+
+def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slots: Tensor,
+              spec: NCASpec, steps: int, generator: torch.Generator,
+              record: list[Tensor] | None = None, update_noise: float = 0.0) -> Tensor:
+    """Run ``steps`` NCA steps with the input cells clamped to ``values``.
+
+    With the post-process, the first ``steps - 1`` steps apply f to channels 0..C-2 and the last
+    step recomputes the output channel; without it, f writes all C channels on every step.
+
+    Args:
+        x: [B, P, C, H, W] lattices; values: [B, P, K] input scalars; positions: long [K] or
+            [B, K] flat input cells; slots: long [K]; generator: fire-mask stream.
+        record: if given, the lattice after every step is appended ([B, P, C, H, W] each).
+        update_noise: amplitude of U(-a, a) noise added to every update before the fire mask
+            (Variengien's noisy update, a robustness condition).
+    Returns:
+        the lattices after the steps, [B, P, C, H, W].
+    """
+    b, p, c, h, w = x.shape
+    keep, write = clamp_inputs(x, input_vectors(params, values, spec, slots), positions)
+
+    def clamp(lattice: Tensor) -> Tensor:
+        return (lattice.reshape(b, p, c, h * w) * keep + write).reshape(b, p, c, h, w)
+
+    f_steps = steps - 1 if spec.post_process else steps
+    for _ in range(f_steps):
+        x = clamp(x)
+        delta = update_delta(params, x, spec)
+        if spec.post_process:
+            delta = torch.cat([delta, torch.zeros(b, p, 1, h, w, dtype=x.dtype)], dim=2)
+        if update_noise:
+            delta = delta + update_noise * (torch.rand(delta.shape, generator=generator) * 2 - 1)
+        fire = torch.rand(b, p, 1, h, w, generator=generator) < spec.fire_rate
+        x = x + delta * fire
+        if record is not None:
+            record.append(x)
+    if spec.post_process:
+        x = clamp(x)
+        x = torch.cat([x[:, :, :-1], post_process(params, x)], dim=2)
+        if record is not None:
+            record.append(x)
+    return x
+
+
+def read_outputs(x: Tensor, outputs: Tensor) -> Tensor:
+    """The last channel at the output cells: [B, P, C, H, W] -> [B, P, A]."""
+    return x[:, :, -1, outputs[:, 0], outputs[:, 1]]
+
+
+def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
+                 generator: torch.Generator, update_noise: float = 0.0) -> tuple[Tensor, Tensor]:
+    """One environment step of the controller: clamp the observation, run N steps, read Q.
+
+    Args:
+        x: [B, P, C, H, W]; obs: [B, P, n_obs] scaled observations.
+    Returns:
+        (lattices [B, P, C, H, W], Q-values / action scores [B, P, n_actions]).
+    """
+    repeat = nca.spec.input_repeat
+    values = obs.repeat(1, 1, repeat)
+    slots = torch.arange(nca.n_obs).repeat(repeat)
+    positions = flat_index(nca.input_cells, nca.spec.width)
+    x = run_steps(params, x, values, positions, slots, nca.spec, nca.spec.steps, generator,
+                  update_noise=update_noise)
+    return x, read_outputs(x, nca.output_cells) * nca.spec.q_scale
+
+
+def bound_penalty(x: Tensor, spec: NCASpec) -> Tensor:
+    """``bound_weight`` x mean squared overflow of the lattice beyond +-bound (0-dim)."""
+    overflow = x - x.clamp(-spec.bound, spec.bound)
+    return spec.bound_weight * overflow.square().mean()
+
+
+# ----------------------------------------------------------------------------- lattice pool
+
+def random_lattices(n: int, spec: NCASpec, generator: torch.Generator) -> Tensor:
+    """Fresh lattices, uniform in [-init_range, init_range]: [n, C, H, W]."""
+    shape = (n, spec.channels, spec.height, spec.width)
+    return (torch.rand(shape, generator=generator) * 2 - 1) * spec.init_range
+
+
+class LatticePool:
+    """A pool of lattices (METHOD.md section 2) that never takes back a NaN/Inf lattice.
+
+    ``sample`` draws a batch and swaps ``fresh`` of it for fresh random lattices; ``put_back``
+    writes the evolved lattices back, replacing every non-finite one by a fresh lattice and
+    counting it in ``nonfinite_replaced``.
+    """
+
+    def __init__(self, size: int, spec: NCASpec, generator: torch.Generator):
+        self.spec = spec
+        self.generator = generator
+        self.lattices = random_lattices(size, spec, generator)
+        self.nonfinite_replaced = 0
+
+    def __len__(self) -> int:
+        return self.lattices.shape[0]
+
+    def sample(self, batch: int, fresh: int) -> tuple[Tensor, Tensor]:
+        """Return (indices long [batch], lattices [batch, C, H, W]), ``fresh`` of them new."""
+        index = torch.randperm(len(self), generator=self.generator)[:batch]
+        lattices = self.lattices[index].clone()
+        if fresh:
+            lattices[:fresh] = random_lattices(fresh, self.spec, self.generator)
+        return index, lattices
+
+    def put_back(self, index: Tensor, lattices: Tensor) -> int:
+        """Write lattices [batch, C, H, W] back; return how many non-finite ones were replaced."""
+        lattices = lattices.detach().clone()
+        bad = ~torch.isfinite(lattices).flatten(1).all(dim=1)
+        n_bad = int(bad.sum())
+        if n_bad:
+            lattices[bad] = random_lattices(n_bad, self.spec, self.generator)
+            self.nonfinite_replaced += n_bad
+        self.lattices[index] = lattices
+        return n_bad

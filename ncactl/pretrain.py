@@ -1,0 +1,166 @@
+"""Pre-training: standard, implicit-criticality and explicit-criticality (METHOD.md section 3).
+
+All three share the lattice pool and the bound penalty and run N NCA steps per training step:
+
+- ``standard`` (Variengien): random inputs U[-1, 1] at the control task's input cells; the last
+  channel at every output cell must equal ``target_scale`` x the mean of the inputs (MSE).
+- ``implicit``: the same target, but every step draws new input positions anywhere on the lattice
+  except the output cells (per lattice), so information has to cross the whole lattice.
+- ``explicit``: random positions and inputs (redrawn every ``input_period`` NCA steps so the
+  lattice is driven); after ``corr_warmup`` steps, ``corr_steps`` frames are recorded and the loss
+  is ``1/xi`` of their dynamic correlation (section 6), plus the bound penalty. The post-process
+  is not trained in this stage.
+
+Every method logs its loss per step and the correlation length xi of the current NCA every
+``xi_every`` steps, measured by one fixed protocol (:func:`measure_xi`) so the methods compare.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ncactl import criticality, records
+from ncactl.envs import ENV_INFO
+from ncactl.nca import NCA, LatticePool, Params, bound_penalty, flat_index, random_lattices, read_outputs, run_steps
+from ncactl.seeding import torch_generator
+from ncactl.specs import NCASpec, PretrainSpec, RunSpec
+
+POST_PROCESS_PARAMS = ("squeeze_w", "squeeze_b", "expand_w", "expand_b", "readout_w", "readout_b")
+
+
+@dataclass
+class PretrainResult:
+    state: dict[str, Tensor]
+    final_xi: float
+    succeeded: bool
+    nonfinite_replaced: int
+
+
+def build_nca(spec: RunSpec, seed: int) -> NCA:
+    """A fresh NCA for the run's environment, initialised from the run's ``init`` stream."""
+    info = ENV_INFO[spec.env.id]
+    return NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
+
+
+def random_positions(batch: int, n_cells: int, nca: NCA, generator: torch.Generator) -> Tensor:
+    """Distinct random input cells per lattice, never on an output cell: long [batch, n_cells]."""
+    spec = nca.spec
+    scores = torch.rand(batch, spec.height * spec.width, generator=generator)
+    scores[:, flat_index(nca.output_cells, spec.width)] = 2.0
+    return scores.argsort(dim=1)[:, :n_cells]
+
+
+def driven_rollout(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, generator: torch.Generator,
+                   fire: torch.Generator) -> tuple[Tensor, Tensor]:
+    """Warm up, then record the information channels under random, redrawn inputs.
+
+    Args:
+        x: [B, 1, C, H, W].
+    Returns:
+        (final lattices [B, 1, C, H, W], frames [T, B*(C-1), H, W] with T = corr_steps).
+    """
+    batch, n_cells = x.shape[0], nca.n_obs * nca.spec.input_repeat
+    slots = torch.arange(nca.n_obs).repeat(nca.spec.input_repeat)
+    positions = random_positions(batch, n_cells, nca, generator)
+    frames: list[Tensor] = []
+    total, done = spec.corr_warmup + spec.corr_steps, 0
+    while done < total:
+        chunk = min(spec.input_period, total - done)
+        values = torch.rand(batch, 1, n_cells, generator=generator) * 2 - 1
+        record: list[Tensor] = []
+        steps = chunk + 1 if nca.spec.post_process else chunk  # +1: the post-process step
+        x = run_steps(params, x, values, positions, slots, nca.spec, steps, fire, record)
+        frames.extend(record[:chunk])
+        done += chunk
+    stacked = torch.stack(frames[spec.corr_warmup:total])[:, :, 0, :-1]  # [T, B, C-1, H, W]
+    t, b, c, h, w = stacked.shape
+    return x, stacked.reshape(t, b * c, h, w)
+
+
+def measure_xi(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices: int = 8) -> float:
+    """xi of the NCA's driven dynamics under one fixed protocol (same lattices, masks, inputs)."""
+    generator, fire = torch_generator(seed, "eval"), torch_generator(seed + 1, "eval")
+    with torch.no_grad():
+        x = random_lattices(lattices, nca.spec, generator).unsqueeze(1)
+        _, frames = driven_rollout(params, nca, x, spec, generator, fire)
+        return float(criticality.correlation_length(frames, remove_spatial_mean=spec.remove_spatial_mean,
+                                                    fit_max=spec.fit_max, floor=spec.xi_floor))
+
+
+def explicit_loss(frames: Tensor, spec: PretrainSpec) -> Tensor:
+    """``1/xi`` of the recorded frames [T, B*(C-1), H, W] (0-dim).
+
+    While no point of C(r) lies above the fit's floor (a fresh NCA is the identity, so only the
+    clamped input cells move), ``1/xi`` is flat with zero gradient. The loss then falls back to
+    ``kappa_none + 1 - C(1)``, which is larger than any fitted ``1/xi`` and pushes neighbouring
+    cells to co-vary until the fit has points. This bootstrap is our addition (the thesis does not
+    say how it left the flat start); it never acts once correlations exist.
+    """
+    r, c = criticality.correlation_profile(frames, remove_spatial_mean=spec.remove_spatial_mean)
+    kappa = criticality.fit_inverse_correlation_length(r, c, fit_max=spec.fit_max, floor=spec.xi_floor)
+    if c[1].detach() > spec.xi_floor:
+        return kappa
+    return kappa.detach() + 1.0 - c[1]
+
+
+def mean_target_loss(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, positions: Tensor,
+                     generator: torch.Generator, fire: torch.Generator) -> tuple[Tensor, Tensor]:
+    """Standard / implicit loss: MSE of every output cell against the scaled input mean.
+
+    Returns:
+        (task loss 0-dim, final lattices [B, 1, C, H, W]).
+    """
+    n_cells = positions.shape[-1]
+    values = torch.rand(x.shape[0], 1, n_cells, generator=generator) * 2 - 1
+    slots = torch.arange(nca.n_obs).repeat(nca.spec.input_repeat)
+    x = run_steps(params, x, values, positions, slots, nca.spec, nca.spec.steps, fire)
+    target = spec.target_scale * values.mean(dim=-1, keepdim=True)
+    return F.mse_loss(read_outputs(x, nca.output_cells), target.expand(-1, -1, nca.n_actions)), x
+
+
+def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
+             progress: records.Progress = records.no_progress) -> PretrainResult:
+    """Pre-train a fresh NCA with ``spec.pretrain.method``; return its weights and xi."""
+    p, nspec = spec.pretrain, spec.nca
+    nca = build_nca(spec, seed)
+    pool = LatticePool(p.pool_size, nspec, torch_generator(seed, "lattice"))
+    inputs, fire = torch_generator(seed, "inputs"), torch_generator(seed, "fire")
+    trained = [param for name, param in nca.params.items()
+               if not (p.method == "explicit" and name in POST_PROCESS_PARAMS)]
+    optimiser = torch.optim.Adam(trained, lr=p.lr)
+    fixed_positions = flat_index(nca.input_cells, nspec.width)
+    xi = measure_xi(nca.stacked(), nca, p, seed)
+    log(0, {records.PRETRAIN_XI: xi})
+    for step in range(1, p.steps + 1):
+        index, lattices = pool.sample(p.batch, p.fresh_per_batch)
+        x = lattices.unsqueeze(1)
+        params = nca.stacked()
+        if p.method == "explicit":
+            x, frames = driven_rollout(params, nca, x, p, inputs, fire)
+            task = explicit_loss(frames, p)
+            penalty = bound_penalty(frames, nspec)
+        else:
+            positions = (fixed_positions if p.method == "standard"
+                         else random_positions(p.batch, fixed_positions.numel(), nca, inputs))
+            task, x = mean_target_loss(params, nca, x, p, positions, inputs, fire)
+            penalty = bound_penalty(x, nspec)
+        loss = task + penalty
+        if not torch.isfinite(loss):
+            raise records.TrainingDiverged(f"pre-training loss became {float(loss)} at step {step}")
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        pool.put_back(index, x[:, 0])
+        values = {records.PRETRAIN_LOSS: float(loss.detach()), records.PRETRAIN_TASK_LOSS: float(task.detach()),
+                  records.PRETRAIN_BOUND: float(penalty.detach())}
+        if step % p.xi_every == 0 or step == p.steps:
+            xi = measure_xi(nca.stacked(), nca, p, seed)
+            values[records.PRETRAIN_XI] = xi
+        log(step, values)
+        progress(step, p.steps)
+    state = {name: param.detach().clone() for name, param in nca.params.items()}
+    return PretrainResult(state, xi, xi > p.xi_success, pool.nonfinite_replaced)

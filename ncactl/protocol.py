@@ -1,0 +1,246 @@
+"""Experiments x variants x seeds -> jobs, and the executors that run them (DESIGN.md).
+
+A job is (experiment, variant, seed) with its fully resolved spec. ``run_job`` does one job end
+to end: pre-training (from the content-hashed cache when another job already computed it),
+control training, per-run metrics, and an atomic commit of the run folder. Jobs run in this
+process, in a local process pool (one torch thread per worker), or as Ray tasks; the result of a
+job depends only on its spec and seed, never on the executor.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import torch
+
+from ncactl import records
+from ncactl.specs import Experiments, RunSpec
+from ncactl.store import RunRecorder, Store, pretrain_key
+
+
+@dataclass(frozen=True)
+class Job:
+    spec: RunSpec
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.spec.experiment}/{self.spec.variant}/seed={self.seed}"
+
+
+@dataclass
+class Outcome:
+    job: str
+    status: str  # "done", "failed", "skipped" (already done), "busy" (another process holds it)
+    reason: str = ""
+    wall_s: float = 0.0
+
+
+@dataclass
+class ProtocolSummary:
+    outcomes: list[Outcome] = field(default_factory=list)
+
+    def count(self, status: str) -> int:
+        return sum(o.status == status for o in self.outcomes)
+
+    @property
+    def failed(self) -> list[Outcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+
+def expand(experiments: Experiments, names: list[str], *, scale: str, seeds: int | None = None,
+           seed: int | None = None, variants: list[str] | None = None) -> list[Job]:
+    """Jobs of the named experiments: every variant (or the given ones) x seeds."""
+    jobs = []
+    for name in names:
+        entry = experiments.entry(name)
+        for variant in variants or entry.variants:
+            spec = experiments.resolve(name, variant, scale)
+            chosen = [seed] if seed is not None else range(seeds if seeds is not None else spec.seeds)
+            jobs.extend(Job(spec, k) for k in chosen)
+    return jobs
+
+
+# ---------------------------------------------------------------------- one job
+
+def _tensor_bytes(payload: dict) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    return buffer.getvalue()
+
+
+def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
+                     progress: records.Progress) -> tuple[dict, dict]:
+    """The job's pre-trained weights, computed once per content hash and cached in the store.
+
+    Returns:
+        (state dict of the NCA parameters, info with final_xi / succeeded / cache key).
+    """
+    from ncactl.pretrain import pretrain
+
+    key = pretrain_key(job.spec, job.seed)
+    with store.pretrain_lock(key):
+        cached = store.cached_pretrain(key)
+        if cached is None:
+            inner = RunRecorder()
+            result = pretrain(job.spec, job.seed, inner.logger("pretrain"), progress)
+            info = {"final_xi": result.final_xi, "succeeded": result.succeeded,
+                    "nonfinite_replaced": result.nonfinite_replaced, "key": key,
+                    "method": job.spec.pretrain.method}
+            cached = store.commit_pretrain(key, _tensor_bytes(result.state), inner.metrics_frame(), info)
+    info = json.loads((cached / "info.json").read_text())
+    metrics = pq.read_table(cached / "metrics.parquet").to_pandas()
+    recorder.metrics.extend(metrics.itertuples(index=False, name=None))
+    state = torch.load(cached / "weights.pt", weights_only=True)
+    return state, info
+
+
+def run_summary(spec: RunSpec, curve_steps: list[int], curve_scores: list[float],
+                pretrain_info: dict) -> dict:
+    """Per-run metrics stored in the manifest and read by the report."""
+    from ncactl.evaluate import curve_metrics
+
+    summary = curve_metrics(np.asarray(curve_steps), np.asarray(curve_scores), spec.env.id)
+    summary.update(env=spec.env.id, arch=spec.arch, pretrain=spec.pretrain.method,
+                   control=spec.control if spec.stage == "train" else "none",
+                   pretrain_xi=pretrain_info.get("final_xi"),
+                   pretrain_succeeded=pretrain_info.get("succeeded"))
+    return summary
+
+
+def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
+    """The lattice at the end of one greedy episode (at most 500 steps) of the best weights.
+
+    Returns:
+        long frame: channel, row, col, value (for the report's Figs. 7 / 15).
+    """
+    from ncactl.envs import env_info
+    from ncactl.evaluate import run_episodes
+    from ncactl.nca import NCA
+    from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
+
+    info = env_info(spec.env.id)
+    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
+    nca.params.load_state_dict(state)
+    seeds = episode_seeds(numpy_rng(seed + 7, "eval"), 1, evaluation=True).reshape(1, 1)
+    episode = run_episodes(nca.stacked(), nca, spec.env.id, seeds, min(500, spec.env.max_steps),
+                           torch_generator(seed + 7, "eval"), record_frames=True)
+    lattice = episode.frames[-1].numpy()
+    c, h, w = lattice.shape
+    grid = np.indices((c, h, w)).reshape(3, -1)
+    return pd.DataFrame({"channel": grid[0], "row": grid[1], "col": grid[2], "value": lattice.reshape(-1)})
+
+
+def execute(job: Job, store: Store, progress: records.Progress = records.no_progress) -> Outcome:
+    """Run one job and commit its run folder (done or failed). Never raises for a job failure."""
+    spec, started = job.spec, time.time()
+    recorder = RunRecorder()
+    try:
+        state, info = pretrained_state(job, store, recorder, progress)
+        model = {"spec": spec.model_dump(mode="json"), "state": state}
+        if spec.stage == "pretrain":
+            summary = run_summary(spec, [], [], info)
+        else:
+            if spec.control == "ddqn":
+                from ncactl.ddqn import train_ddqn as train
+            else:
+                from ncactl.es import train_es as train
+            result = train(spec, job.seed, state, recorder.logger("train"), progress)
+            for step, episode, env_seed, score, length in result.evals:
+                recorder.add_eval("validation", step, episode, env_seed, score, length)
+            summary = run_summary(spec, result.curve_steps, result.curve_scores, info)
+            model.update(state=result.state, best_state=result.best_state)
+            recorder.tables["lattice"] = final_lattice(spec, job.seed, result.best_state)
+        store.commit_run(spec, job.seed, recorder, status="done", started=started,
+                         model=_tensor_bytes(model), summary=summary)
+        return Outcome(job.name, "done", wall_s=time.time() - started)
+    except (records.TrainingDiverged, RuntimeError, ValueError, FloatingPointError) as error:
+        reason = f"{type(error).__name__}: {error}"
+        detail = traceback.format_exc(limit=3)
+        store.commit_run(spec, job.seed, recorder, status="failed", reason=reason, started=started,
+                         summary={"traceback": detail, **run_summary(spec, [], [], {})})
+        return Outcome(job.name, "failed", reason, time.time() - started)
+
+
+def run_locked(job: Job, store_root: str, force: bool,
+               progress: records.Progress = records.no_progress) -> Outcome:
+    """Run a job unless it is done or another process holds it (the unit every executor calls)."""
+    torch.set_num_threads(1)
+    store = Store(store_root)
+    lock = store.job_lock(job.spec, job.seed)
+    try:
+        lock.acquire(timeout=0)
+    except Exception:
+        return Outcome(job.name, "busy")
+    try:
+        if not force and store.is_done(job.spec, job.seed):
+            return Outcome(job.name, "skipped")
+        return execute(job, store, progress)
+    finally:
+        lock.release()
+
+
+# ---------------------------------------------------------------------- executors
+
+def run_jobs(jobs: list[Job], store: Store, *, workers: int = 1, backend: str = "local",
+             ray_address: str | None = None, force: bool = False,
+             on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+             progress: records.Progress = records.no_progress) -> ProtocolSummary:
+    """Run jobs, skipping finished ones; failures are stored and the rest go on."""
+    store.ensure_writable()
+    store.clean_partial()
+    summary = ProtocolSummary()
+    root = str(store.root)
+    if backend == "ray":
+        return _run_ray(jobs, root, force, ray_address, workers, summary, on_outcome)
+    if workers <= 1:
+        for job in jobs:
+            outcome = run_locked(job, root, force, progress)
+            summary.outcomes.append(outcome)
+            on_outcome(outcome)
+        return summary
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_locked, job, root, force) for job in jobs]
+        for future in as_completed(futures):
+            outcome = future.result()
+            summary.outcomes.append(outcome)
+            on_outcome(outcome)
+    return summary
+
+
+def _run_ray(jobs, root, force, address, workers, summary, on_outcome) -> ProtocolSummary:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("the ray backend needs the 'ray' extra: pip install 'ncactl[ray]'") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        kwargs = {"address": address} if address else {"num_cpus": max(1, workers), "include_dashboard": False}
+        ray.init(**kwargs, log_to_driver=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    task = ray.remote(num_cpus=1)(run_locked)
+    pending = [task.remote(job, root, force) for job in jobs]
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        outcome = ray.get(ready[0])
+        summary.outcomes.append(outcome)
+        on_outcome(outcome)
+    if started_here:
+        ray.shutdown()
+    return summary
+
+
+def outcomes_frame(summary: ProtocolSummary) -> pd.DataFrame:
+    return pd.DataFrame([o.__dict__ for o in summary.outcomes])
+
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")

@@ -1,0 +1,57 @@
+"""Replay memory with an early memory (METHOD.md section 4).
+
+The first ``early_size`` transitions are kept for good in the early memory; later ones go to a
+ring-buffer main memory. Each batch draws ``round(early_fraction * batch)`` transitions from the
+early memory and the rest from the main one (all from whichever is non-empty while the other is).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ReplayMemory:
+    """Transitions (obs, action, reward, next_obs, done) as preallocated numpy arrays."""
+
+    def __init__(self, obs_dim: int, early_size: int, main_size: int, early_fraction: float):
+        self.early_size, self.main_size, self.early_fraction = early_size, main_size, early_fraction
+        capacity = early_size + main_size
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros(capacity, np.int64)
+        self.reward = np.zeros(capacity, np.float32)
+        self.done = np.zeros(capacity, np.float32)
+        self.n_early = 0
+        self.n_main = 0
+        self._main_cursor = 0
+
+    def __len__(self) -> int:
+        return self.n_early + self.n_main
+
+    def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, done: bool) -> None:
+        """Store one transition; ``done`` means terminated (no bootstrap), not truncated."""
+        if self.n_early < self.early_size:
+            slot = self.n_early
+            self.n_early += 1
+        else:
+            slot = self.early_size + self._main_cursor
+            self._main_cursor = (self._main_cursor + 1) % self.main_size
+            self.n_main = min(self.n_main + 1, self.main_size)
+        self.obs[slot], self.action[slot], self.reward[slot] = obs, action, reward
+        self.next_obs[slot], self.done[slot] = next_obs, float(done)
+
+    def sample_index(self, batch: int, rng: np.random.Generator) -> np.ndarray:
+        """Indices [batch] of a batch: the early share first, then the main share."""
+        n_early = int(round(self.early_fraction * batch))
+        if self.n_main == 0:
+            n_early = batch
+        elif self.n_early == 0:
+            n_early = 0
+        early = rng.integers(0, self.n_early, size=n_early) if n_early else np.zeros(0, np.int64)
+        main = self.early_size + rng.integers(0, self.n_main, size=batch - n_early)
+        return np.concatenate([early, main]).astype(np.int64)
+
+    def sample(self, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        """(obs [B, D], action [B], reward [B], next_obs [B, D], done [B])."""
+        i = self.sample_index(batch, rng)
+        return self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.done[i]

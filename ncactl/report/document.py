@@ -1,0 +1,382 @@
+"""REPORT.md with every table and figure under a short factual caption (METHOD.md section 7).
+
+Works on partial results: an experiment without runs gets a line saying so, missing and failed
+runs are listed. Same inputs give byte-identical tables and REPORT.md (no timestamps, fixed
+bootstrap seeds, sorted iteration).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves
+from ncactl.report.paper import THRESHOLDS, paper_note
+from ncactl.report.tables import TABLE_NOTE, experiment_table, to_markdown, write_table
+
+__all__ = ["write_report"]
+
+_XLABELS = {"ddqn": "optimisation step", "es": "generation"}
+_YLABELS = {
+    "CartPole-v1": "validation score (steps balanced)",
+    "LunarLander-v3": "validation score (episode return)",
+}
+_ROMAN = re.compile(r"[IVXLC]+")
+
+
+def write_report(
+    out_dir: str | Path,
+    *,
+    summaries: pd.DataFrame | None,
+    evals: pd.DataFrame | None,
+    metrics: pd.DataFrame | None,
+    experiments: Mapping[str, Mapping],
+    lattices: pd.DataFrame | None = None,
+    extra_figures: Sequence[tuple[Path, str]] = (),
+    missing: Sequence[str] = (),
+    notes: str = "",
+    validation_stage: str | None = None,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> Path:
+    """Write tables/, figures/ and REPORT.md under ``out_dir``.
+
+    Args:
+        out_dir: the report folder (created if needed).
+        summaries: one row per run (see ``tables.experiment_table``).
+        evals: validation episodes (experiment, variant, seed, stage, step, episode, score, ...).
+        metrics: long-format metrics (experiment, variant, seed, stage, step, key, value).
+        experiments: name -> {"table": "I", "title": str, "variants": [names]}, optionally
+            "seeds" (runs expected per variant) and "specs" (variant -> {arch, pretrain,
+            control, env}); dict order is the report's order.
+        lattices: final lattices for the channel figures, or None.
+        extra_figures: (path, caption) of figures made elsewhere (e.g. the Ising figures);
+            files outside ``out_dir`` are copied into figures/.
+        missing: descriptions of runs the caller knows are missing, listed verbatim.
+        notes: Markdown put under the title (e.g. scale, machine, code version).
+        validation_stage: the evals stage holding validation points (None: all rows).
+        n_boot, seed: bootstrap resamples and seed for tables and bands.
+
+    Returns:
+        The path of REPORT.md.
+    """
+    out = Path(out_dir)
+    tables_dir, figures_dir = out / "tables", out / "figures"
+    tables_dir.mkdir(parents=True, exist_ok=True)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    summaries = _frame(summaries)
+
+    lines = ["# ncactl reproduction report", ""]
+    if notes:
+        lines += [notes.strip(), ""]
+    lines += _overview(summaries, experiments, tables_dir)
+    for name, info in experiments.items():
+        lines += _experiment_section(
+            name,
+            info,
+            summaries,
+            evals,
+            tables_dir,
+            figures_dir,
+            validation_stage=validation_stage,
+            n_boot=n_boot,
+            seed=seed,
+        )
+    lines += _pretrain_section(metrics, summaries, figures_dir)
+    lines += _lattice_section(lattices, experiments, figures_dir)
+    lines += _extra_section(extra_figures, out, figures_dir)
+    lines += _missing_section(summaries, experiments, missing)
+    report = out / "REPORT.md"
+    report.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
+    return report
+
+
+def _frame(df: pd.DataFrame | None) -> pd.DataFrame:
+    cols = ["experiment", "variant", "seed", "status"]
+    if df is None or len(df) == 0 or not all(c in df for c in cols):
+        return pd.DataFrame(columns=cols)
+    return df.sort_values(["experiment", "variant", "seed"], kind="stable").reset_index(drop=True)
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", str(name)).strip("-") or "experiment"
+
+
+def _label(name: str, info: Mapping) -> str:
+    table = str(info.get("table") or "").strip()
+    if not table:
+        return name
+    return f"Table {table}" if _ROMAN.fullmatch(table) else table
+
+
+def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], tables_dir: Path) -> list[str]:
+    rows = []
+    for name, info in experiments.items():
+        runs = summaries[summaries["experiment"] == name]
+        seeds = info.get("seeds")
+        expected = int(seeds) * len(info.get("variants", [])) if seeds else None
+        rows.append(
+            {
+                "experiment": name,
+                "table": _label(name, info),
+                "variants": len(info.get("variants", [])),
+                "done": int((runs["status"] == "done").sum()),
+                "failed": int((runs["status"] == "failed").sum()),
+                "expected": "-" if expected is None else str(expected),
+            }
+        )
+    df = pd.DataFrame(rows, columns=["experiment", "table", "variants", "done", "failed", "expected"])
+    write_table(df, tables_dir, "runs", caption="Stored runs per experiment")
+    return [
+        "## Runs",
+        "",
+        "Stored runs per experiment (done: finished; failed: ended with an error or a "
+        "diverged model; expected: seeds x variants where the experiment states its seeds).",
+        "",
+        to_markdown(df),
+    ]
+
+
+def _experiment_section(
+    name: str,
+    info: Mapping,
+    summaries: pd.DataFrame,
+    evals: pd.DataFrame | None,
+    tables_dir: Path,
+    figures_dir: Path,
+    *,
+    validation_stage: str | None,
+    n_boot: int,
+    seed: int,
+) -> list[str]:
+    label = _label(name, info)
+    title = str(info.get("title") or name)
+    lines = [f"## {label}: {title}", "", f"Experiment `{name}`.", ""]
+    runs = summaries[summaries["experiment"] == name]
+    if len(runs) == 0:
+        return lines + [f"No runs stored for experiment `{name}` yet.", ""]
+    variants = list(info.get("variants") or sorted(runs["variant"].unique()))
+    table = experiment_table(
+        summaries,
+        name,
+        variants,
+        expected=info.get("seeds"),
+        specs=info.get("specs"),
+        n_boot=n_boot,
+        seed=seed,
+    )
+    slug = _slug(name)
+    n_done = int((runs["status"] == "done").sum())
+    n_failed = int((runs["status"] == "failed").sum())
+    caption = f"{title}. {n_done} runs done, {n_failed} failed. " + TABLE_NOTE.format(
+        n_boot=n_boot, seed=seed
+    )
+    write_table(table, tables_dir, f"table_{slug}", caption=caption)
+    lines += [
+        f"**{label}.** {caption}",
+        "",
+        to_markdown(table),
+        f"Files: [md](tables/table_{slug}.md), [csv](tables/table_{slug}.csv), "
+        f"[tex](tables/table_{slug}.tex).",
+        "",
+    ]
+    lines += _paper_notes(runs, variants)
+
+    env = _single(runs, "env")
+    controls = sorted(runs["control"].dropna().unique()) if "control" in runs else []
+    xlabel = (
+        " / ".join(f"{_XLABELS.get(c, 'step')} ({c.upper()})" for c in controls)
+        if len(controls) > 1
+        else _XLABELS.get(controls[0] if controls else "", "training step")
+    )
+    figure = validation_curves(
+        _done_only(evals, runs),
+        name,
+        variants,
+        figures_dir / f"curves_{slug}.png",
+        title=f"{label}: {title}",
+        stage=validation_stage,
+        xlabel=xlabel,
+        ylabel=_YLABELS.get(env, "validation score"),
+        thresholds=THRESHOLDS.get(env),
+        n_boot=n_boot,
+        seed=seed,
+    )
+    if figure is None:
+        return lines + [f"No validation points stored for experiment `{name}`.", ""]
+    thresholds = THRESHOLDS.get(env)
+    lines += [
+        f"![{label} validation curves](figures/{figure.name})",
+        "",
+        f"*Figure: {label}, validation score during training. Top: every run, one panel "
+        "per variant (done runs only); a point is the mean score over that validation's "
+        "episodes. Bottom: "
+        "mean over runs with a pointwise 95% percentile bootstrap band (runs resampled, "
+        f"{n_boot} resamples, seed {seed})."
+        + (
+            f" Dotted / dashed: the propensity ({thresholds[0]:g}) and success "
+            f"({thresholds[1]:g}) thresholds."
+            if thresholds
+            else ""
+        )
+        + "*",
+        "",
+    ]
+    return lines
+
+
+def _done_only(evals: pd.DataFrame | None, runs: pd.DataFrame) -> pd.DataFrame | None:
+    """Validation rows of the experiment's done runs (failed runs are left out, as in the table)."""
+    if evals is None or len(evals) == 0 or "experiment" not in evals:
+        return None
+    keys = ["experiment", "variant", "seed"]
+    done = runs.loc[runs["status"] == "done", keys].drop_duplicates()
+    return evals.merge(done, on=keys, how="inner")
+
+
+def _single(runs: pd.DataFrame, column: str) -> str:
+    if column not in runs:
+        return ""
+    values = sorted(str(v) for v in runs[column].dropna().unique())
+    return values[0] if len(values) == 1 else ""
+
+
+def _paper_notes(runs: pd.DataFrame, variants: Sequence[str]) -> list[str]:
+    if "env" not in runs or "control" not in runs:
+        return []
+    notes = []
+    for variant in variants:
+        vr = runs[runs["variant"] == variant]
+        if len(vr):
+            note = paper_note(str(vr.iloc[0]["env"]), str(vr.iloc[0]["control"]))
+            if note:
+                notes.append(f"- `{variant}`: {note}.")
+    return notes + [""] if notes else []
+
+
+def _pretrain_section(metrics: pd.DataFrame | None, summaries: pd.DataFrame, figures_dir: Path) -> list[str]:
+    lines = ["## Pre-training", ""]
+    loss = pretrain_curves(
+        metrics,
+        summaries,
+        "pretrain/loss",
+        figures_dir / "pretrain_loss.png",
+        title="Pre-training loss (cf. thesis Fig. 13)",
+        ylabel="loss",
+    )
+    xi = pretrain_curves(
+        metrics,
+        summaries,
+        "pretrain/xi",
+        figures_dir / "pretrain_xi.png",
+        title="Correlation length during pre-training (cf. thesis Figs. 14, 16)",
+        ylabel="correlation length xi (cells)",
+    )
+    grouping = (
+        "Thin lines: single pre-training runs; thick: their mean per architecture and "
+        "pre-training method. A pre-training shared by several experiments is drawn once."
+    )
+    if loss is None and xi is None:
+        return lines + ["No pre-training metrics stored.", ""]
+    if loss is not None:
+        lines += [
+            f"![pre-training loss](figures/{loss.name})",
+            "",
+            f"*Figure: pre-training loss (`pretrain/loss`) over pre-training steps. {grouping}*",
+            "",
+        ]
+    if xi is not None:
+        lines += [
+            f"![pre-training xi](figures/{xi.name})",
+            "",
+            "*Figure: correlation length xi (`pretrain/xi`) of the NCA over pre-training "
+            f"steps, standard vs implicit vs explicit. {grouping}*",
+            "",
+        ]
+    return lines
+
+
+def _lattice_section(
+    lattices: pd.DataFrame | None, experiments: Mapping[str, Mapping], figures_dir: Path
+) -> list[str]:
+    if lattices is None or len(lattices) == 0 or "experiment" not in lattices:
+        return []
+    lines = ["## Lattices", ""]
+    stored = set(lattices["experiment"].unique())
+    order = [n for n in experiments if n in stored] + sorted(stored - set(experiments))
+    for name in order:
+        label = _label(name, experiments.get(name, {}))
+        path = lattice_channels(
+            lattices,
+            figures_dir / f"lattice_{_slug(name)}.png",
+            experiment=name,
+            title=f"{label}: final lattices",
+        )
+        if path is not None:
+            lines += [
+                f"![{label} lattices](figures/{path.name})",
+                "",
+                f"*Figure: {label} (cf. thesis Figs. 7, 15), the two highest-variance "
+                "information channels of the final lattice of a badly- and a well-performing "
+                "run (labels as stored). White: positive, black: negative, grey: zero.*",
+                "",
+            ]
+    return lines
+
+
+def _extra_section(extra: Sequence[tuple[Path, str]], out: Path, figures_dir: Path) -> list[str]:
+    if not extra:
+        return []
+    lines = ["## Further figures", ""]
+    for path, caption in extra:
+        path = Path(path)
+        if not path.is_file():
+            lines += [f"Figure not found: `{path.name}` ({caption}).", ""]
+            continue
+        if not path.resolve().is_relative_to(out.resolve()):
+            target = figures_dir / path.name
+            if path.resolve() != target.resolve():
+                shutil.copyfile(path, target)
+            path = target
+        rel = Path(os.path.relpath(path.resolve(), out.resolve())).as_posix()
+        lines += [f"![{caption}]({rel})", "", f"*Figure: {caption}*", ""]
+    return lines
+
+
+def _missing_section(
+    summaries: pd.DataFrame, experiments: Mapping[str, Mapping], missing: Sequence[str]
+) -> list[str]:
+    lines = ["## Missing and failed runs", ""]
+    absent = [n for n in experiments if not (summaries["experiment"] == n).any()]
+    short = []
+    for name, info in experiments.items():
+        seeds = info.get("seeds")
+        runs = summaries[summaries["experiment"] == name]
+        for variant in info.get("variants", []) if seeds and len(runs) else []:
+            have = int(runs.loc[runs["variant"] == variant, "seed"].nunique())
+            if have < int(seeds):
+                short.append(f"- `{name}` / `{variant}`: {have} of {int(seeds)} runs stored.")
+    failed = summaries[summaries["status"] == "failed"]
+    if absent:
+        lines += ["Experiments with no stored run:", ""]
+        lines += [f"- `{n}` ({_label(n, experiments[n])})" for n in absent] + [""]
+    if short:
+        lines += ["Variants with fewer runs than expected:", ""] + short + [""]
+    if missing:
+        lines += ["Missing runs reported by the store:", ""]
+        lines += [f"- {m}" for m in missing] + [""]
+    if len(failed):
+        lines += ["Failed runs (excluded from every metric, counted in `runs`):", ""]
+        for row in failed.itertuples(index=False):
+            reason = getattr(row, "reason", None)
+            tail = f": {reason}" if isinstance(reason, str) and reason else ""
+            lines.append(f"- `{row.experiment}` / `{row.variant}` / seed {row.seed}{tail}")
+        lines.append("")
+    if not (absent or short or missing or len(failed)):
+        lines += ["None.", ""]
+    return lines

@@ -1,0 +1,81 @@
+"""``ncactl report``: read the Parquet store, hand the frames to the report package.
+
+Reads only Parquet and manifests (never MLflow, never torch). Unreadable files are named and
+skipped; missing runs are listed in REPORT.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+
+from ncactl.report import write_report
+from ncactl.specs import Experiments
+from ncactl.store import Store, collect, summaries
+
+
+def _experiment_table(experiments: Experiments, scale_seeds: int | None) -> dict[str, dict]:
+    table = {}
+    for name in experiments.names:
+        entry = experiments.entry(name)
+        specs = {}
+        for variant in entry.variants:
+            spec = experiments.resolve(name, variant)
+            specs[variant] = {"arch": spec.arch, "pretrain": spec.pretrain.method,
+                              "control": spec.control if spec.stage == "train" else "none", "env": spec.env.id}
+        table[name] = {"table": entry.table, "title": entry.title, "variants": list(entry.variants),
+                       "specs": specs, **({"seeds": scale_seeds} if scale_seeds else {})}
+    return table
+
+
+def _lattices(store: Store, frame: pd.DataFrame) -> pd.DataFrame | None:
+    """Final lattices of the best and the worst run of every experiment (Figs. 7, 15)."""
+    if frame.empty or "max_score" not in frame:
+        return None
+    rows = []
+    done = frame[(frame["status"] == "done") & frame["max_score"].notna()]
+    for experiment, group in done.groupby("experiment"):
+        if len(group) < 2:
+            continue
+        for label, row in (("good", group.loc[group["max_score"].idxmax()]),
+                           ("bad", group.loc[group["max_score"].idxmin()])):
+            path = store.run_dir(experiment, row["variant"], int(row["seed"])) / "lattice.parquet"
+            if path.is_file():
+                lattice = pq.read_table(path).to_pandas()
+                lattice.insert(0, "label", label)
+                lattice.insert(0, "seed", int(row["seed"]))
+                lattice.insert(0, "variant", row["variant"])
+                lattice.insert(0, "experiment", experiment)
+                rows.append(lattice)
+    return pd.concat(rows, ignore_index=True) if rows else None
+
+
+def build_report(store: Store, experiments: Experiments, out: Path | None = None) -> tuple[Path, list[str]]:
+    """Write the report; return (REPORT.md path, unreadable files skipped)."""
+    out = out or store.root / "report"
+    frame, problems = summaries(store)
+    evals, bad_evals = collect(store, "evals")
+    metrics, bad_metrics = collect(store, "metrics")
+    problems += bad_evals + bad_metrics
+    if not frame.empty:
+        bad_runs = {p.split(":")[0].rsplit("/", 1)[0] for p in bad_evals + bad_metrics}
+        keep = [str(store.run_dir(r.experiment, r.variant, r.seed)) not in bad_runs for r in frame.itertuples()]
+        frame = frame[keep]
+    extra = []
+    for name, caption in (("ising_xi_vs_temperature.png",
+                           "Fig. 1: correlation length of the 2D Ising model against temperature "
+                           "(median over replicas, IQR band); exact Tc = 2.269 solid, the thesis's 2.18 dashed."),
+                          ("ising_correlation_profiles.png",
+                           "Fig. 2: dynamic correlation C(r) of the 2D Ising model below, at and above Tc.")):
+        path = out / "figures" / name
+        if path.is_file():
+            extra.append((path, caption))
+    seeds = int(frame["seed"].nunique()) if not frame.empty else None
+    notes = (f"Rendered by `ncactl report` from {len(frame)} stored runs under `{store.runs}`. "
+             f"Our numbers beside the thesis's; thresholds and definitions as in METHOD.md section 7.")
+    path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
+                        experiments=_experiment_table(experiments, seeds), lattices=_lattices(store, frame),
+                        extra_figures=extra, notes=notes, validation_stage="validation")
+    return path, problems

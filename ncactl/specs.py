@@ -1,0 +1,272 @@
+"""Experiment specs: pydantic models, experiments.yaml loading, variants and scales.
+
+Config is data, validated once at the edge (STYLE.md). ``experiments.yaml`` holds ``defaults``
+(a partial :class:`RunSpec`), named ``variants`` (partial overrides), ``experiments`` (which
+variants, plus their own overrides) and ``scales`` (overrides applied last). Resolution order:
+defaults <- experiment overrides <- variant overrides <- scale overrides (the scale's
+``per_env`` block last of all). Every experiment x variant x scale is resolved and validated when
+the file is loaded, so a bad value anywhere is reported at once, with its path.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class SpecError(ValueError):
+    """A spec file or value is invalid; the message names the field or path."""
+
+
+class Spec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EnvSpec(Spec):
+    id: Literal["CartPole-v1", "LunarLander-v3"] = Field(
+        "CartPole-v1", description="gymnasium environment id")
+    max_steps: int = Field(2000, ge=1, description="episode step cap (the paper: 2000)")
+
+
+class NCASpec(Spec):
+    height: int = Field(8, ge=3, description="lattice rows H")
+    width: int = Field(8, ge=3, description="lattice columns W")
+    channels: int = Field(12, ge=3, description="channels C; the last one is the output channel")
+    perception: Literal["learned", "sobel"] = Field(
+        "learned", description="3x3 perception: learned conv (Variengien) or fixed identity+Sobel+Laplacian")
+    perception_width: int = Field(32, ge=1, description="output width of the learned 3x3 perception")
+    hidden_width: int = Field(32, ge=1, description="width of the per-cell hidden layer of f")
+    pre_process: bool = Field(True, description="new architecture: observation MLP into channels 0..C-2")
+    post_process: bool = Field(True, description="new architecture: channel-attention readout of the last channel")
+    pre_process_width: int = Field(16, ge=1, description="hidden width of the pre-process MLP")
+    attention_reduction: int = Field(2, ge=1, description="squeeze ratio r of the channel attention")
+    match_parameters: bool = Field(
+        True, description="widen the core when a part is off so all variants stay within ~15% in size")
+    input_repeat: int = Field(1, ge=1, description="input cells per observation dimension")
+    fire_rate: float = Field(0.5, gt=0.0, le=1.0, description="Bernoulli rate of the per-cell fire mask")
+    steps: int = Field(24, ge=2, description="NCA steps per environment step / pre-training step (N)")
+    boundary: Literal["zero", "circular"] = Field("zero", description="lattice boundary")
+    init_range: float = Field(0.1, gt=0.0, description="fresh lattices are U[-init_range, init_range]")
+    bound: float = Field(5.0, gt=0.0, description="bound of the lattice values for the penalty")
+    bound_weight: float = Field(100.0, ge=0.0, description="weight of the mean squared overflow (Variengien: 100)")
+    q_scale: float = Field(
+        10.0, gt=0.0,
+        description="Q = q_scale * last channel (Variengien: 100); keeps Q of ~20 inside the bound")
+
+
+class PretrainSpec(Spec):
+    method: Literal["standard", "implicit", "explicit"] = Field("implicit", description="METHOD.md section 3")
+    steps: int = Field(1000, ge=0, description="pre-training optimisation steps")
+    batch: int = Field(32, ge=1, description="lattices per step")
+    pool_size: int = Field(256, ge=1, description="lattice pool size P")
+    fresh_per_batch: int = Field(4, ge=1, description="fresh random lattices per batch (at least one)")
+    lr: float = Field(1e-3, gt=0.0, description="Adam learning rate")
+    target_scale: float = Field(1.0, gt=0.0, description="target = target_scale * mean of the inputs")
+    corr_steps: int = Field(32, ge=4, description="explicit: recorded NCA steps T_corr for C(r)")
+    corr_warmup: int = Field(16, ge=0, description="explicit: transient NCA steps discarded before recording")
+    input_period: int = Field(8, ge=1, description="explicit: inputs are redrawn every this many NCA steps")
+    remove_spatial_mean: bool = Field(True, description="remove the per-frame spatial mean before C(r)")
+    fit_max: float = Field(3.0, ge=1.0, description="largest r of the exponential fit (L/4..L/2 on small lattices)")
+    xi_floor: float = Field(0.01, gt=0.0, lt=1.0, description="C(r) below this is noise and left out of the fit")
+    xi_every: int = Field(25, ge=1, description="log xi every this many steps (xi needs its own rollout)")
+    xi_success: float = Field(1.5, gt=0.0, description="explicit runs succeed when the final xi exceeds this")
+
+    @model_validator(mode="after")
+    def _fresh_fits(self) -> "PretrainSpec":
+        if self.fresh_per_batch > self.batch:
+            raise ValueError("fresh_per_batch must not exceed batch")
+        if self.batch > self.pool_size:
+            raise ValueError("batch must not exceed pool_size")
+        return self
+
+
+class DDQNSpec(Spec):
+    steps: int = Field(3500, ge=1, description="optimisation steps (paper: 3500 on CartPole, x3 on LunarLander)")
+    batch: int = Field(32, ge=1, description="transitions per optimisation step")
+    lattices: int = Field(2, ge=1, description="lattice configurations N per transition, folded into the batch")
+    gamma: float = Field(0.95, gt=0.0, le=1.0, description="discount")
+    tau: float = Field(0.1, gt=0.0, le=1.0, description="Polyak rate of the target network (paper: 0.1)")
+    lr: float = Field(1e-3, gt=0.0, description="AdamW learning rate (paper: 1e-3, no annealing)")
+    weight_decay: float = Field(0.01, ge=0.0, description="AdamW weight decay (torch default)")
+    grad_clip: float = Field(10.0, gt=0.0, description="gradient norm clip; keeps early TD errors bounded")
+    env_pool: int = Field(10, ge=1, description="environment pool size")
+    env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
+    lattice_pool: int = Field(512, ge=1, description="lattice pool size")
+    fresh_lattices: int = Field(1, ge=0, description="fresh random lattices per acting batch")
+    early_memory: int = Field(1000, ge=1, description="size of the early memory (first transitions)")
+    early_fraction: float = Field(0.25, ge=0.0, le=1.0, description="share of each batch drawn from the early memory")
+    memory: int = Field(50000, ge=1, description="main replay memory capacity")
+    eps_start: float = Field(1.0, ge=0.0, le=1.0, description="epsilon at step 0")
+    eps_end: float = Field(0.05, ge=0.0, le=1.0, description="epsilon after eps_steps (linear schedule)")
+    eps_steps: int = Field(1500, ge=1, description="length of the linear epsilon schedule")
+    validate_every: int = Field(50, ge=1, description="validation every V optimisation steps")
+    validate_episodes: int = Field(3, ge=1, description="episodes per validation point (one jumps by +-100)")
+
+
+class ESSpec(Spec):
+    generations: int = Field(50, ge=1, description="generations (paper: 50 on CartPole, x3 on LunarLander)")
+    mu: int = Field(20, ge=2, description="parents kept by truncation selection; mu children per generation")
+    sigma0: float = Field(0.2, gt=0.0, description="initial per-tensor mutation sigma")
+    p0: float = Field(0.05, ge=0.0, le=1.0, description="initial per-tensor mutation probability (paper)")
+    tensor_fraction: float = Field(0.1, gt=0.0, le=1.0, description="share of tensors mutated per child (paper: 10%)")
+    rule: Literal["lognormal", "literal"] = Field(
+        "lognormal", description="strategy update: log-normal (default) or the paper's additive exp rule")
+    episodes: int = Field(2, ge=1, description="episodes per fitness evaluation")
+
+    @model_validator(mode="after")
+    def _even_parents(self) -> "ESSpec":
+        if self.mu % 2:
+            raise ValueError("mu must be even (parents are paired)")
+        return self
+
+
+class RunSpec(Spec):
+    """Everything that determines one run, after defaults, variant and scale."""
+
+    experiment: str = Field("", description="experiment name")
+    variant: str = Field("", description="variant name")
+    stage: Literal["pretrain", "train"] = Field("train", description="what a job of this experiment does")
+    control: Literal["ddqn", "es"] = Field("ddqn", description="control training algorithm")
+    seeds: int = Field(10, ge=1, description="seeds of the protocol (paper: 10)")
+    env: EnvSpec = EnvSpec()
+    nca: NCASpec = NCASpec()
+    pretrain: PretrainSpec = PretrainSpec()
+    ddqn: DDQNSpec = DDQNSpec()
+    es: ESSpec = ESSpec()
+
+    @property
+    def arch(self) -> str:
+        """The architecture label of Tables I-II."""
+        pre, post = self.nca.pre_process, self.nca.post_process
+        return {(True, True): "new", (False, False): "old",
+                (False, True): "new-no-pre-process", (True, False): "new-no-post-process"}[(pre, post)]
+
+
+class ExperimentEntry(Spec):
+    table: str = Field("", description="the paper's table or figure this experiment reproduces")
+    title: str = Field("", description="one-line description")
+    variants: list[str] = Field(min_length=1, description="names from the top-level variants")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="differences from defaults")
+
+
+class ExperimentsFile(Spec):
+    defaults: dict[str, Any] = Field(default_factory=dict)
+    variants: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    experiments: dict[str, ExperimentEntry]
+    scales: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+
+def deep_merge(base: dict, override: dict) -> dict:
+    """Return ``base`` updated recursively with ``override`` (neither is modified)."""
+    merged = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def _format_validation(error: ValidationError, where: str) -> str:
+    first = error.errors()[0]
+    path = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    more = len(error.errors()) - 1
+    tail = f" (and {more} more)" if more else ""
+    return f"{where}: {path}: {first['msg']}{tail}"
+
+
+class Experiments:
+    """A loaded, fully validated experiments.yaml."""
+
+    def __init__(self, raw: ExperimentsFile, source: str):
+        self.raw = raw
+        self.source = source
+        for scale in self.scale_names:
+            for name in raw.experiments:
+                for variant in raw.experiments[name].variants:
+                    self.resolve(name, variant, scale)
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.raw.experiments)
+
+    @property
+    def scale_names(self) -> list[str]:
+        return list(self.raw.scales) or ["full"]
+
+    def entry(self, name: str) -> ExperimentEntry:
+        if name not in self.raw.experiments:
+            raise SpecError(f"unknown experiment {name!r}; known: {', '.join(self.names)}")
+        return self.raw.experiments[name]
+
+    def resolve(self, name: str, variant: str, scale: str = "full") -> RunSpec:
+        """The resolved spec of one experiment variant at one scale."""
+        entry = self.entry(name)
+        if variant not in entry.variants:
+            raise SpecError(f"experiment {name!r} has no variant {variant!r}; "
+                            f"its variants: {', '.join(entry.variants)}")
+        if variant not in self.raw.variants:
+            raise SpecError(f"{self.source}: experiments.{name}.variants: {variant!r} is not "
+                            f"defined under the top-level 'variants'")
+        if self.raw.scales and scale not in self.raw.scales:
+            raise SpecError(f"unknown scale {scale!r}; known: {', '.join(self.scale_names)}")
+        scale_block = dict(self.raw.scales.get(scale, {}))
+        per_env = scale_block.pop("per_env", {}) or {}
+        merged = deep_merge(self.raw.defaults, entry.overrides)
+        merged = deep_merge(merged, self.raw.variants[variant])
+        merged = deep_merge(merged, scale_block)
+        env_id = merged.get("env", {}).get("id", EnvSpec().id)
+        merged = deep_merge(merged, per_env.get(env_id, {}))
+        merged.update(experiment=name, variant=variant)
+        try:
+            return RunSpec.model_validate(merged)
+        except ValidationError as error:
+            raise SpecError(_format_validation(
+                error, f"{self.source}: experiment {name!r}, variant {variant!r}, scale {scale!r}")) from None
+
+
+def load_experiments(path: str | Path) -> Experiments:
+    """Load and validate an experiments file; raise :class:`SpecError` with one clear message."""
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"experiments file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        raise SpecError(f"{path}: malformed YAML{where}: {getattr(error, 'problem', error)}") from None
+    if not isinstance(data, dict):
+        raise SpecError(f"{path}: expected a mapping with 'experiments' at the top level")
+    try:
+        raw = ExperimentsFile.model_validate(data)
+    except ValidationError as error:
+        raise SpecError(_format_validation(error, str(path))) from None
+    return Experiments(raw, str(path))
+
+
+def spec_hash(payload: Any) -> str:
+    """A stable content hash (hex, 16 chars) of JSON-serialisable data or a pydantic model."""
+    if isinstance(payload, BaseModel):
+        payload = payload.model_dump(mode="json")
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def flatten(spec: BaseModel | dict, prefix: str = "") -> dict[str, Any]:
+    """Flatten a (nested) spec to ``{"nca.height": 8, ...}`` for MLflow params."""
+    data = spec.model_dump(mode="json") if isinstance(spec, BaseModel) else spec
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat

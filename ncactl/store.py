@@ -1,0 +1,356 @@
+"""The result store: run folders, Parquet, manifests, locks, the pre-training cache, MLflow mirror.
+
+The only module that touches ``results/`` (DESIGN.md, result store). Layout::
+
+    <root>/runs/experiment=<e>/variant=<v>/seed=<k>/
+        spec.json  manifest.json  metrics.parquet  evals.parquet  model.pt  [extra parquet]
+    <root>/cache/pretrain/<hash>/   weights.pt  metrics.parquet  info.json
+    <root>/locks/                   one lock file per job (filelock)
+    <root>/mlflow.db                the MLflow mirror (rebuilt from the Parquet store)
+
+A run folder is written under a dot-prefixed temporary name (ignored by pyarrow.dataset) and
+renamed when complete, so a folder that exists is whole.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+import uuid
+import warnings
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import filelock
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ncactl.specs import RunSpec, flatten, spec_hash
+
+CODE_VERSION = "0.1.0"
+"""Bumped whenever a change alters results; part of every run id (not the git commit, so
+unrelated commits do not invalidate finished runs; the commit is recorded in the manifest)."""
+
+METRICS_SCHEMA = pa.schema([("stage", pa.string()), ("step", pa.int64()), ("key", pa.string()),
+                            ("value", pa.float64())])
+EVALS_SCHEMA = pa.schema([("stage", pa.string()), ("step", pa.int64()), ("episode", pa.int64()),
+                          ("env_seed", pa.int64()), ("score", pa.float64()), ("length", pa.int64())])
+
+
+class StoreError(RuntimeError):
+    """The results directory cannot be used (unwritable, corrupt run folder, ...)."""
+
+
+def git_commit() -> str:
+    """The commit of the code that runs, with ``-dirty`` when the tree has local changes."""
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                                text=True, check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + ("-dirty" if dirty else "")
+
+
+def package_versions() -> dict[str, str]:
+    names = ["torch", "gymnasium", "numpy", "pandas", "pyarrow", "pydantic", "mlflow"]
+    versions = {"python": platform.python_version()}
+    for name in names:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "missing"
+    return versions
+
+
+def run_id(spec: RunSpec, seed: int) -> str:
+    """Content hash of the resolved spec, the seed and the code version."""
+    return spec_hash({"spec": spec.model_dump(mode="json"), "seed": seed, "code": CODE_VERSION})
+
+
+def pretrain_key(spec: RunSpec, seed: int) -> str:
+    """Content hash of everything that determines pre-trained weights."""
+    return spec_hash({"env": spec.env.id, "nca": spec.nca.model_dump(mode="json"),
+                      "pretrain": spec.pretrain.model_dump(mode="json"), "seed": seed,
+                      "code": CODE_VERSION})
+
+
+def write_parquet(frame: pd.DataFrame, path: Path, schema: pa.Schema | None = None) -> None:
+    """Write a frame to ``path`` through a temporary file and a rename (never half-written)."""
+    table = pa.Table.from_pandas(frame, schema=schema, preserve_index=False)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+def write_json(data: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+@dataclass
+class RunRecorder:
+    """Collects a run's records in memory (off the hot path); the store writes them once."""
+
+    metrics: list[tuple[str, int, str, float]] = field(default_factory=list)
+    evals: list[tuple[str, int, int, int, float, int]] = field(default_factory=list)
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+    def logger(self, stage: str):
+        """A ``log(step, values)`` callback that files records under ``stage``."""
+        def log(step: int, values: dict[str, float]) -> None:
+            for key, value in values.items():
+                self.metrics.append((stage, int(step), key, float(value)))
+        return log
+
+    def add_eval(self, stage: str, step: int, episode: int, env_seed: int, score: float, length: int) -> None:
+        self.evals.append((stage, int(step), int(episode), int(env_seed), float(score), int(length)))
+
+    def metrics_frame(self) -> pd.DataFrame:
+        return pd.DataFrame(self.metrics, columns=METRICS_SCHEMA.names)
+
+    def evals_frame(self) -> pd.DataFrame:
+        return pd.DataFrame(self.evals, columns=EVALS_SCHEMA.names)
+
+
+class Store:
+    """A results directory."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.runs = self.root / "runs"
+        self.cache = self.root / "cache" / "pretrain"
+        self.locks = self.root / "locks"
+
+    def ensure_writable(self) -> None:
+        """Create the store's folders; StoreError when the directory cannot be written."""
+        try:
+            for folder in (self.runs, self.cache, self.locks):
+                folder.mkdir(parents=True, exist_ok=True)
+            probe = self.locks / f".probe-{uuid.uuid4().hex}"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as error:
+            raise StoreError(f"results directory {self.root} is not writable: {error.strerror}") from None
+
+    # ------------------------------------------------------------------ run folders
+
+    def run_dir(self, experiment: str, variant: str, seed: int) -> Path:
+        return self.runs / f"experiment={experiment}" / f"variant={variant}" / f"seed={seed}"
+
+    def manifest(self, folder: Path) -> dict | None:
+        """The manifest of a run folder, or None when it is missing or unreadable."""
+        try:
+            return json.loads((folder / "manifest.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def is_done(self, spec: RunSpec, seed: int) -> bool:
+        """True when this exact job (same run id) finished, done or failed, earlier."""
+        manifest = self.manifest(self.run_dir(spec.experiment, spec.variant, seed))
+        return bool(manifest) and manifest.get("run_id") == run_id(spec, seed) and \
+            manifest.get("status") in ("done", "failed")
+
+    def job_lock(self, spec: RunSpec, seed: int) -> filelock.FileLock:
+        """A lock that keeps two processes from running the same job."""
+        return filelock.FileLock(self.locks / f"{spec.experiment}.{spec.variant}.{seed}.lock")
+
+    def commit_run(self, spec: RunSpec, seed: int, recorder: RunRecorder, *, status: str,
+                   reason: str = "", started: float, model: bytes | None = None,
+                   summary: dict | None = None, command: list[str] | None = None) -> Path:
+        """Write a complete run folder atomically and return its path."""
+        final = self.run_dir(spec.experiment, spec.variant, seed)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.parent / f".tmp-seed={seed}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        write_json(spec.model_dump(mode="json"), tmp / "spec.json")
+        write_parquet(recorder.metrics_frame(), tmp / "metrics.parquet", METRICS_SCHEMA)
+        write_parquet(recorder.evals_frame(), tmp / "evals.parquet", EVALS_SCHEMA)
+        for name, frame in recorder.tables.items():
+            write_parquet(frame, tmp / f"{name}.parquet")
+        if model is not None:
+            (tmp / "model.pt").write_bytes(model)
+        manifest = {
+            "run_id": run_id(spec, seed), "experiment": spec.experiment, "variant": spec.variant,
+            "seed": seed, "git_commit": git_commit(), "code_version": CODE_VERSION,
+            "versions": package_versions(), "command": command if command is not None else sys.argv,
+            "started": started, "finished": time.time(), "wall_s": time.time() - started,
+            "status": status, "reason": reason, "summary": summary or {},
+        }
+        write_json(manifest, tmp / "manifest.json")
+        if final.exists():
+            trash = final.parent / f".trash-seed={seed}-{uuid.uuid4().hex[:8]}"
+            os.replace(final, trash)
+            os.replace(tmp, final)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+        return final
+
+    def run_folders(self) -> list[Path]:
+        """Every committed run folder (those with a manifest), sorted."""
+        return sorted(p.parent for p in self.runs.glob("experiment=*/variant=*/seed=*/manifest.json"))
+
+    def clean_partial(self) -> int:
+        """Remove temporary folders left by killed processes; return how many were removed."""
+        removed = 0
+        for pattern in ("experiment=*/variant=*/.tmp-*", "experiment=*/variant=*/.trash-*"):
+            for leftover in self.runs.glob(pattern):
+                shutil.rmtree(leftover, ignore_errors=True)
+                removed += 1
+        return removed
+
+    # ------------------------------------------------------------------ pre-training cache
+
+    def cached_pretrain(self, key: str) -> Path | None:
+        folder = self.cache / key
+        return folder if (folder / "info.json").is_file() else None
+
+    def pretrain_lock(self, key: str) -> filelock.FileLock:
+        return filelock.FileLock(self.locks / f"pretrain.{key}.lock")
+
+    def commit_pretrain(self, key: str, weights: bytes, metrics: pd.DataFrame, info: dict) -> Path:
+        final = self.cache / key
+        tmp = self.cache / f".tmp-{key}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir(parents=True)
+        (tmp / "weights.pt").write_bytes(weights)
+        write_parquet(metrics, tmp / "metrics.parquet", METRICS_SCHEMA)
+        write_json(info, tmp / "info.json")
+        if final.exists():
+            shutil.rmtree(tmp)
+        else:
+            os.replace(tmp, final)
+        return final
+
+
+# ---------------------------------------------------------------------- reading
+
+def read_run(folder: Path) -> dict[str, Any]:
+    """Read one run folder: manifest, spec, metrics and evals frames.
+
+    Raises:
+        StoreError: the folder is missing, or a file in it is corrupt.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise StoreError(f"run folder not found: {folder}")
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text())
+        spec = json.loads((folder / "spec.json").read_text())
+    except (OSError, ValueError) as error:
+        raise StoreError(f"run folder {folder} is corrupt or incomplete: {error}") from None
+    frames = {}
+    for name in ("metrics", "evals"):
+        try:
+            frames[name] = pq.read_table(folder / f"{name}.parquet").to_pandas()
+        except (OSError, pa.ArrowException) as error:
+            raise StoreError(f"{folder / (name + '.parquet')} is unreadable: {error}") from None
+    return {"manifest": manifest, "spec": spec, **frames}
+
+
+def load_model_bytes(folder: Path) -> io.BytesIO:
+    path = Path(folder) / "model.pt"
+    if not path.is_file():
+        raise StoreError(f"{folder} holds no model.pt")
+    return io.BytesIO(path.read_bytes())
+
+
+def collect(store: Store, name: str) -> tuple[pd.DataFrame, list[str]]:
+    """Concatenate ``<name>.parquet`` of every run folder with its experiment/variant/seed.
+
+    Returns:
+        (frame, problems): unreadable files are skipped and named in ``problems``.
+    """
+    frames, problems = [], []
+    for folder in store.run_folders():
+        path = folder / f"{name}.parquet"
+        if not path.is_file():
+            continue
+        try:
+            frame = pq.read_table(path).to_pandas()
+        except (OSError, pa.ArrowException) as error:
+            problems.append(f"{path}: {error}")
+            continue
+        manifest = store.manifest(folder) or {}
+        frame.insert(0, "seed", manifest.get("seed"))
+        frame.insert(0, "variant", manifest.get("variant"))
+        frame.insert(0, "experiment", manifest.get("experiment"))
+        frames.append(frame)
+    return (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()), problems
+
+
+def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
+    """One row per run from the manifests' ``summary`` blocks (see ``evaluate.run_summary``)."""
+    rows, problems = [], []
+    for folder in store.run_folders():
+        manifest = store.manifest(folder)
+        if manifest is None:
+            problems.append(f"{folder / 'manifest.json'}: unreadable")
+            continue
+        rows.append({"experiment": manifest["experiment"], "variant": manifest["variant"],
+                     "seed": manifest["seed"], "status": manifest["status"],
+                     "reason": manifest.get("reason", ""), "wall_s": manifest.get("wall_s"),
+                     "git_commit": manifest.get("git_commit"), **manifest.get("summary", {})})
+    return pd.DataFrame(rows), problems
+
+
+# ---------------------------------------------------------------------- MLflow mirror
+
+def mirror_to_mlflow(store: Store, uri: str | None = None) -> int:
+    """Bring the MLflow mirror level with the Parquet store; return the number of runs added.
+
+    One process does this (never the workers): SQLite stores race under concurrent migration.
+    When the tracking store is unavailable or locked, warn and return; a later call catches up.
+    """
+    uri = uri or f"sqlite:///{(store.root / 'mlflow.db').resolve()}"
+    try:
+        import mlflow
+        from mlflow.entities import Metric, Param, RunTag
+        from mlflow.tracking import MlflowClient
+
+        client = MlflowClient(tracking_uri=uri)
+        added = 0
+        for folder in store.run_folders():
+            manifest = store.manifest(folder)
+            if not manifest:
+                continue
+            name = f"ncactl/{manifest['experiment']}"
+            experiment = client.get_experiment_by_name(name)
+            experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
+            existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'", max_results=1)
+            if existing:
+                continue
+            data = read_run(folder)
+            run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
+            tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
+            params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
+            metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
+                       for row in data["metrics"].itertuples() if pd.notna(row.value)]
+            for key, value in (manifest.get("summary") or {}).items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
+                    metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
+            client.log_batch(run.info.run_id, tags=tags)
+            for start in range(0, len(params), 100):
+                client.log_batch(run.info.run_id, params=params[start:start + 100])
+            for start in range(0, len(metrics), 1000):
+                client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
+            client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
+            added += 1
+        del mlflow
+        return added
+    except Exception as error:  # the mirror must never cost a stored run
+        warnings.warn(f"MLflow mirror not updated ({type(error).__name__}: {error}); "
+                      f"the Parquet store is complete, rerun with --sync-mlflow later", stacklevel=2)
+        return 0

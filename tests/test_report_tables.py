@@ -1,0 +1,289 @@
+"""Tables, writers and REPORT.md on small hand-built stores."""
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ncactl.report import paper_row, write_report
+from ncactl.report.paper import PAPER_ROWS, paper_note
+from ncactl.report.tables import TABLE_COLUMNS, experiment_table, to_latex, to_markdown, write_table
+
+CARTPOLE, LUNAR = "CartPole-v1", "LunarLander-v3"
+
+
+def _run(
+    experiment,
+    variant,
+    seed,
+    mean_score,
+    propensity,
+    success,
+    *,
+    status="done",
+    arch="new",
+    pretrain="standard",
+    control="ddqn",
+    env=CARTPOLE,
+):
+    return {
+        "experiment": experiment,
+        "variant": variant,
+        "seed": seed,
+        "status": status,
+        "env": env,
+        "arch": arch,
+        "pretrain": pretrain,
+        "control": control,
+        "max_score": mean_score * 2,
+        "mean_score": mean_score,
+        "first_above_low": math.nan,
+        "first_above_high": math.nan,
+        "propensity": propensity,
+        "success": success,
+        "wall_s": 1.0,
+    }
+
+
+@pytest.fixture
+def summaries():
+    rows = [
+        _run("t1", "old", 0, 10.0, True, False, arch="old"),
+        _run("t1", "old", 1, 20.0, False, False, arch="old"),
+        _run("t1", "old", 2, 60.0, True, True, arch="old"),
+        _run("t1", "old", 3, 999.0, True, True, arch="old", status="failed"),
+        _run("t1", "new", 0, 700.0, True, True),
+        _run("t1", "new", 1, 800.0, True, False),
+        _run("lunar", "es", 0, -50.0, True, False, pretrain="explicit", control="es", env=LUNAR),
+        _run("other", "new", 0, 5.0, False, False),  # another experiment: must not leak in
+    ]
+    return pd.DataFrame(rows).sample(frac=1.0, random_state=0)  # stored order must not matter
+
+
+def test_paper_rows():
+    assert paper_row("old", "standard", "ddqn", CARTPOLE)["average"] == 52
+    row = paper_row("new", "explicit", "es", CARTPOLE)
+    assert (row["propensity"], row["success"], row["average"], row["std"]) == (100, 100, 1308, 399)
+    assert paper_row("new", "implicit", "ddqn", CARTPOLE)["std"] == 42
+    assert paper_row("new", "explicit", "ddqn", LUNAR) is None
+    assert paper_row("new", "implicit", "es", CARTPOLE) is None
+    assert len(PAPER_ROWS) == 7
+    assert "200" in paper_note(LUNAR, "es") and paper_note(CARTPOLE, "es") is None
+    paper_row("old", "standard", "ddqn", CARTPOLE)["average"] = 0  # a copy: table unchanged
+    assert paper_row("old", "standard", "ddqn", CARTPOLE)["average"] == 52
+
+
+def test_experiment_table_values(summaries):
+    t = experiment_table(summaries, "t1", ["old", "new"])
+    assert list(t.columns) == TABLE_COLUMNS
+    assert list(t["variant"]) == ["old", "new"]
+    old, new = t.iloc[0], t.iloc[1]
+    assert old["runs"] == "3/4"  # the failed run is expected but not done
+    assert old["propensity %"] == pytest.approx(200 / 3)
+    assert old["success %"] == pytest.approx(100 / 3)
+    assert old["average"] == pytest.approx(30.0)  # the failed run's 999 is excluded
+    assert old["std"] == pytest.approx(math.sqrt(700.0))  # ddof=1: (400+100+900)/2
+    assert old["IQM"] == pytest.approx(30.0)  # 3 runs: nothing trimmed
+    assert old["CI low"] <= old["average"] <= old["CI high"]
+    assert (old["paper propensity %"], old["paper success %"], old["paper average"], old["paper std"]) == (
+        80,
+        10,
+        52,
+        30,
+    )
+    assert new["runs"] == "2/2"
+    assert (new["propensity %"], new["success %"], new["average"]) == (100.0, 50.0, 750.0)
+    assert new["std"] == pytest.approx(math.sqrt(5000.0))
+    assert (new["paper average"], new["paper std"]) == (750, 685)
+
+
+def test_experiment_table_expected_empty_variant_and_no_paper(summaries):
+    t = experiment_table(summaries, "t1", ["new", "ghost"], expected=10)
+    assert list(t["runs"]) == ["2/10", "0/10"]
+    ghost = t.iloc[1]
+    assert all(np.isnan(ghost[c]) for c in TABLE_COLUMNS[2:])
+    lunar = experiment_table(summaries, "lunar", ["es"]).iloc[0]
+    assert lunar["average"] == -50.0 and np.isnan(lunar["std"])  # one run: std undefined
+    assert lunar["CI low"] == lunar["CI high"] == -50.0
+    assert np.isnan(lunar["paper average"])
+    spec = {"ghost": {"arch": "new", "pretrain": "implicit", "control": "ddqn", "env": CARTPOLE}}
+    with_spec = experiment_table(summaries, "t1", ["ghost"], specs=spec).iloc[0]
+    assert with_spec["paper average"] == 1198
+    assert len(experiment_table(None, "t1", [])) == 0
+
+
+def test_experiment_table_is_reproducible(summaries):
+    a = experiment_table(summaries, "t1", ["old", "new"])
+    b = experiment_table(summaries.iloc[::-1], "t1", ["old", "new"])
+    pd.testing.assert_frame_equal(a, b)
+
+
+EXPECTED_MD = """\
+| variant | runs | propensity % | success % | average | std | IQM | CI low | CI high | paper propensity % | paper success % | paper average | paper std |
+|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
+| old | 3/4 | 67 | 33 | 30.0 | 26.5 | 30.0 | 10.0 | 60.0 | 80 | 10 | 52 | 30 |
+| new | 2/2 | 100 | 50 | 750.0 | 70.7 | 750.0 | 700.0 | 800.0 | 90 | 90 | 750 | 685 |
+| ghost | 0/0 | - | - | - | - | - | - | - | - | - | - | - |
+"""
+
+
+def test_markdown_text(summaries):
+    # Bootstrap bounds are exact here: with 3 runs, "all 10" has probability 1/27 > 2.5%.
+    t = experiment_table(summaries, "t1", ["old", "new", "ghost"])
+    assert to_markdown(t) == EXPECTED_MD
+
+
+def test_latex_and_csv(summaries, tmp_path):
+    t = experiment_table(summaries, "t1", ["old", "new"])
+    paths = write_table(t, tmp_path / "tables", "t1", caption="Old vs new 100% & more")
+    assert sorted(paths) == ["csv", "md", "tex"]
+    assert paths["md"].read_text() == to_markdown(t)
+    tex = paths["tex"].read_text()
+    assert "\\begin{tabular}{lrrrrrrrrrrrr}" in tex
+    assert "propensity \\% & success \\%" in tex
+    assert "\\caption{Old vs new 100\\% \\& more}" in tex
+    assert "old & 3/4 & 67 & 33 & 30.0 & 26.5 & 30.0 & 10.0 & 60.0 & 80 & 10 & 52 & 30 \\\\" in tex
+    assert to_latex(t).startswith("\\begin{tabular}")
+    back = pd.read_csv(paths["csv"])
+    assert list(back.columns) == TABLE_COLUMNS
+    assert back.loc[0, "std"] == pytest.approx(math.sqrt(700.0), rel=1e-5)
+    assert back.loc[1, "paper std"] == 685
+
+
+def _store():
+    summaries = pd.DataFrame(
+        [
+            _run("t1", "old", 0, 10.0, False, False, arch="old"),
+            _run("t1", "old", 1, 30.0, True, False, arch="old"),
+            _run("t1", "new", 0, 600.0, True, True),
+            _run("t1", "new", 1, 0.0, False, False, status="failed"),
+        ]
+    )
+    rng = np.random.default_rng(0)
+    evals = pd.DataFrame(
+        [
+            {
+                "experiment": "t1",
+                "variant": v,
+                "seed": s,
+                "stage": "train",
+                "step": step,
+                "episode": ep,
+                "env_seed": 1000 + ep,
+                "score": float(rng.integers(9, 600)),
+                "length": 1,
+            }
+            for v, seeds in (("old", (0, 1)), ("new", (0,)))
+            for s in seeds
+            for step in (0, 50, 100)
+            for ep in range(2)
+        ]
+    )
+    metrics = pd.DataFrame(
+        [
+            {
+                "experiment": "t1",
+                "variant": v,
+                "seed": s,
+                "stage": "pretrain",
+                "step": step,
+                "key": key,
+                "value": val,
+            }
+            for v, s in (("old", 0), ("old", 1), ("new", 0))
+            for step in range(5)
+            for key, val in (("pretrain/loss", 1.0 / (step + 1)), ("pretrain/xi", 0.5 + step))
+        ]
+    )
+    lattices = pd.DataFrame(
+        [
+            {
+                "experiment": "t1",
+                "variant": "new",
+                "seed": s,
+                "label": label,
+                "channel": c,
+                "row": r,
+                "col": q,
+                "value": float(np.sin(r + q * c + s)),
+            }
+            for s, label in ((0, "good"), (1, "bad"))
+            for c in range(4)
+            for r in range(5)
+            for q in range(5)
+        ]
+    )
+    experiments = {
+        "t1": {"table": "I", "title": "Old vs new architecture", "variants": ["old", "new"], "seeds": 2},
+        "t3": {"table": "III", "title": "Standard vs implicit", "variants": ["standard", "implicit"]},
+    }
+    return dict(summaries=summaries, evals=evals, metrics=metrics, lattices=lattices, experiments=experiments)
+
+
+def test_write_report_files_and_missing_experiment(tmp_path):
+    extra = tmp_path / "ising_xi.png"
+    extra.write_bytes(b"\x89PNG fake")
+    report = write_report(
+        tmp_path / "report",
+        **_store(),
+        extra_figures=[(extra, "Ising xi(T)")],
+        missing=["t3/standard/seed=0"],
+        notes="Scale: smoke.",
+    )
+    out = tmp_path / "report"
+    assert report == out / "REPORT.md"
+    for name in ("table_t1", "runs"):
+        for ext in ("md", "csv", "tex"):
+            assert (out / "tables" / f"{name}.{ext}").is_file()
+    assert not (out / "tables" / "table_t3.md").exists()
+    for png in ("curves_t1.png", "pretrain_loss.png", "pretrain_xi.png", "lattice_t1.png", "ising_xi.png"):
+        assert (out / "figures" / png).stat().st_size > 0, png
+    text = report.read_text()
+    assert "Scale: smoke." in text
+    assert "## Table I: Old vs new architecture" in text
+    assert "No runs stored for experiment `t3` yet." in text
+    assert "- `t3` (Table III)" in text  # listed under missing experiments
+    assert "- t3/standard/seed=0" in text
+    assert "- `t1` / `new` / seed 1" in text  # the failed run
+    assert "`t1` / `new`: 1 of 2 runs stored." not in text  # both seeds are stored
+    assert "| old | 2/2 | 50 | 0 | 20.0 | 14.1 |" in text
+    assert "![Ising xi(T)](figures/ising_xi.png)" in text
+    assert "(figures/curves_t1.png)" in text and "(figures/lattice_t1.png)" in text
+
+
+def test_write_report_is_deterministic(tmp_path):
+    a = write_report(tmp_path / "a", **_store())
+    b = write_report(tmp_path / "b", **_store())
+    assert a.read_bytes() == b.read_bytes()
+    for sub in ("tables", "figures"):
+        names = sorted(p.name for p in (tmp_path / "a" / sub).iterdir())
+        assert names == sorted(p.name for p in (tmp_path / "b" / sub).iterdir())
+        for name in names:
+            assert (tmp_path / "a" / sub / name).read_bytes() == (tmp_path / "b" / sub / name).read_bytes(), (
+                name
+            )
+
+
+def test_write_report_on_empty_store(tmp_path):
+    experiments = {"t1": {"table": "I", "title": "Old vs new", "variants": ["old", "new"]}}
+    report = write_report(tmp_path, summaries=None, evals=None, metrics=None, experiments=experiments)
+    text = report.read_text()
+    assert "No runs stored for experiment `t1` yet." in text
+    assert "No pre-training metrics stored." in text
+    assert list((tmp_path / "figures").iterdir()) == []
+
+
+def test_write_report_without_evals(tmp_path):
+    store = _store()
+    store.update(evals=None, metrics=None, lattices=None)
+    text = write_report(tmp_path, **store).read_text()
+    assert "No validation points stored for experiment `t1`." in text
+    assert (tmp_path / "tables" / "table_t1.csv").is_file()
+
+
+def test_report_never_imports_torch():
+    code = "import sys, ncactl.report; assert 'torch' not in sys.modules, 'torch imported'"
+    subprocess.run([sys.executable, "-c", code], check=True)
