@@ -45,7 +45,7 @@ NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow 
 
 
 def fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}")
+    console.print(f"[bold red]error:[/] {message}", soft_wrap=True, highlight=False)
     raise typer.Exit(code)
 
 

@@ -280,7 +280,7 @@ def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     nca.params.load_state_dict(initial_state)
     start = initial_population({k: v.detach() for k, v in nca.params.items()}, 2 * es.mu, es)
     eval_rng, eval_gen = numpy_rng(seed, "eval"), torch_generator(seed, "eval")
-    last: dict = {}
+    last: dict = {}  # the latest generation's seeds and episodes, for the best individual's eval rows
 
     def fitness_fn(params: Params) -> np.ndarray:
         size = next(iter(params.values())).shape[0]

@@ -138,7 +138,7 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
     lattice = episode.frames[-1].numpy()
     c, h, w = lattice.shape
     grid = np.indices((c, h, w)).reshape(3, -1)
-    return pd.DataFrame({"channel": grid[0], "row": grid[1], "col": grid[2], "value": lattice.reshape(-1)})
+    return pd.DataFrame({"channel": grid[0], "row": grid[1], "col": grid[2], "value": lattice.reshape(-1).astype(np.float64)})
 
 
 def execute(job: Job, store: Store, progress: records.Progress = records.no_progress) -> Outcome:

@@ -260,6 +260,24 @@ def read_run(folder: Path) -> dict[str, Any]:
     return {"manifest": manifest, "spec": spec, **frames}
 
 
+def runs_dataset(store: Store, name: str | None = None):
+    """The whole ``runs/`` tree as one ``pyarrow.dataset`` (Hive partitions experiment/variant/seed).
+
+    ``name`` restricts it to one table (``"metrics"``, ``"evals"``, ...); without it every Parquet
+    file is read under the union of their schemas (columns a file lacks are null). Non-Parquet
+    files of the run folders (spec, manifest, weights) are skipped.
+    """
+    import pyarrow.dataset as ds
+
+    pattern = f"experiment=*/variant=*/seed=*/{name or '*'}.parquet"
+    files = sorted(str(p) for p in store.runs.glob(pattern))
+    keys = pa.schema([("experiment", pa.string()), ("variant", pa.string()), ("seed", pa.int64())])
+    schema = pa.unify_schemas([pq.read_schema(f).remove_metadata() for f in files] + [keys]) if files else None
+    partitioning = ds.partitioning(keys, flavor="hive")
+    return ds.dataset(files, schema=schema, format="parquet", partitioning=partitioning,
+                      partition_base_dir=str(store.runs))
+
+
 def load_model_bytes(folder: Path) -> io.BytesIO:
     path = Path(folder) / "model.pt"
     if not path.is_file():

@@ -1,0 +1,224 @@
+"""Shared machinery of the benchmarks: interleaved timing, load monitoring, results, the table.
+
+Every benchmark times its subject and its reference in the same process: repetitions are
+interleaved (subject, reference, subject, ...; the order rotates each round) so a change of
+background load hits both, and the per-call median over the repetitions is reported.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Seconds per call: median over repetitions, and the fastest / slowest repetition."""
+
+    median: float
+    low: float
+    high: float
+    calls: int
+
+    @property
+    def spread(self) -> float:
+        """(slowest - fastest) / median: how noisy the repetitions were."""
+        return (self.high - self.low) / self.median if self.median else 0.0
+
+
+def interleaved(cases: dict[str, Callable[[], Any]], *, reps: int = 5, chunk_s: float = 0.05,
+                warmup: int = 2, max_calls: int = 10_000) -> dict[str, Timing]:
+    """Time every case in interleaved rounds; return per-call timings.
+
+    Each case is calibrated to ``chunk_s`` seconds per repetition (at least one call), then
+    ``reps`` rounds run every case once each, rotating the order from round to round.
+    """
+    calls = {}
+    for name, fn in cases.items():
+        for _ in range(warmup):
+            fn()
+        started = time.perf_counter()
+        fn()
+        one = max(time.perf_counter() - started, 1e-7)
+        calls[name] = max(1, min(max_calls, round(chunk_s / one)))
+    samples: dict[str, list[float]] = {name: [] for name in cases}
+    names = list(cases)
+    for r in range(reps):
+        shift = r % len(names)
+        for name in names[shift:] + names[:shift]:
+            fn, n = cases[name], calls[name]
+            started = time.perf_counter()
+            for _ in range(n):
+                fn()
+            samples[name].append((time.perf_counter() - started) / n)
+    return {name: Timing(statistics.median(s), min(s), max(s), calls[name]) for name, s in samples.items()}
+
+
+def timed_once(fn: Callable[[], Any]) -> tuple[float, Any]:
+    """(wall seconds, return value) of one call."""
+    started = time.perf_counter()
+    value = fn()
+    return time.perf_counter() - started, value
+
+
+# ----------------------------------------------------------------------------- load monitoring
+
+def _busy_jiffies() -> tuple[float, float]:
+    """(busy, total) jiffies of all CPUs from /proc/stat (0, 0 where it is unreadable)."""
+    try:
+        fields = [float(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError):
+        return 0.0, 0.0
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)
+    return sum(fields[:8]) - idle, sum(fields[:8])
+
+
+class LoadMonitor:
+    """How many cores other processes kept busy while a block ran.
+
+    ``with LoadMonitor() as load: ...`` then ``load.other_cores``: the machine's busy CPU time
+    minus this process's own (and its waited-for children's) CPU time, divided by wall time.
+    """
+
+    def __enter__(self) -> LoadMonitor:
+        self._busy0, self._total0 = _busy_jiffies()
+        self._own0 = _own_cpu()
+        self._wall0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        busy1, total1 = _busy_jiffies()
+        wall = time.perf_counter() - self._wall0
+        self.wall_s = wall
+        if total1 <= self._total0 or wall <= 0:
+            self.other_cores = float("nan")
+            return
+        cores = os.cpu_count() or 1
+        busy_s = (busy1 - self._busy0) / (total1 - self._total0) * cores * wall
+        self.own_cores = (_own_cpu() - self._own0) / wall
+        self.other_cores = max(0.0, busy_s / wall - self.own_cores)
+
+
+def _own_cpu() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+# ----------------------------------------------------------------------------- results
+
+@dataclass
+class Result:
+    """One row of the table and one entry of latest.json.
+
+    ``goal`` is compared with ``ratio`` (or with ``value`` where there is no reference) by
+    ``op`` (">=" or "<="); a goal of None is an informational row.
+    """
+
+    name: str
+    value: float
+    unit: str
+    reference: float | None = None
+    ratio: float | None = None
+    goal: float | None = None
+    op: str = ">="
+    note: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.ratio is None and self.reference not in (None, 0):
+            self.ratio = self.value / self.reference
+
+    @property
+    def met(self) -> bool | None:
+        if self.goal is None:
+            return None
+        checked = self.ratio if self.ratio is not None else self.value
+        if checked is None or checked != checked:
+            return False
+        return checked >= self.goal if self.op == ">=" else checked <= self.goal
+
+    def as_json(self) -> dict[str, Any]:
+        return {"value": self.value, "reference": self.reference, "ratio": self.ratio, "goal": self.goal,
+                "goal_op": self.op, "goal_on": "ratio" if self.ratio is not None else "value",
+                "met": self.met, "unit": self.unit, "note": self.note, **self.extra}
+
+
+def _fmt(v: float | None) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return str(v)
+    if v != v:
+        return "nan"
+    a = abs(v)
+    if a == 0:
+        return "0"
+    if a >= 1e5 or a < 1e-3:
+        return f"{v:.3g}"
+    if a >= 100:
+        return f"{v:.0f}"
+    if a >= 10:
+        return f"{v:.1f}"
+    return f"{v:.3g}"
+
+
+def table(rows: list[Result], title: str) -> str:
+    """A fixed-width text table: name, value, unit, reference, ratio, goal, met."""
+    header = ("name", "value", "unit", "reference", "ratio", "goal", "met")
+    body = []
+    for r in rows:
+        goal = "-" if r.goal is None else f"{r.op} {_fmt(r.goal)}"
+        met = "-" if r.met is None else ("yes" if r.met else "NO")
+        body.append((r.name, _fmt(r.value), r.unit, _fmt(r.reference), _fmt(r.ratio), goal, met))
+    widths = [max(len(str(line[i])) for line in [header, *body]) for i in range(len(header))]
+    lines = [title, "  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)),
+             "  ".join("-" * w for w in widths)]
+    for line in body:
+        lines.append("  ".join(str(c).ljust(w) if i in (0, 2) else str(c).rjust(w)
+                               for i, (c, w) in enumerate(zip(line, widths, strict=True))))
+    return "\n".join(lines)
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, cores, torch version and threads, date: the ``_machine`` block of latest.json."""
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    flags = ""
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
+    except (OSError, StopIteration):
+        pass
+    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f" {f}" in flags]
+    return {
+        "cpu": model, "cores": os.cpu_count(), "isa": isa, "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "python": platform.python_version(), "platform": platform.platform(),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+    }
+
+
+def write_json(results: list[Result], machine: dict[str, Any], path: Path) -> None:
+    """Write ``{name: {...}, "_machine": {...}}`` atomically."""
+    data: dict[str, Any] = {r.name: r.as_json() for r in results}
+    data["_machine"] = machine
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
+    os.replace(tmp, path)

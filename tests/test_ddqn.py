@@ -1,0 +1,218 @@
+"""Tests for ncactl.ddqn (METHOD.md section 4): the double-DQN target, stored transitions, loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+from ncactl import ddqn, records
+from ncactl.ddqn import epsilon, polyak, td_targets, train_ddqn
+from ncactl.envs import ENV_INFO
+from ncactl.nca import NCA, random_lattices
+from ncactl.replay import ReplayMemory
+from ncactl.seeding import EVAL_SEED_OFFSET
+
+B, N = 3, 3  # transitions, lattice configurations per transition
+GAMMA = 0.9
+REWARD = torch.tensor([1.0, 0.5, -2.0])
+DONE = torch.tensor([0.0, 1.0, 0.0])  # the middle transition is terminal
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def fresh_state(spec, seed: int = 0) -> dict[str, torch.Tensor]:
+    nca = NCA(spec.nca, 4, 2, gen(seed))
+    return {k: v.detach().clone() for k, v in nca.params.items()}
+
+
+def inputs(spec, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(after_s [B*N, 1, C, H, W], next_obs [B*N, 1, 4]), rows transition-major."""
+    after_s = random_lattices(B * N, spec.nca, gen(seed)).unsqueeze(1)
+    next_obs = (torch.rand(B, 4, generator=gen(seed + 1)) * 2 - 1).repeat_interleave(N, 0).unsqueeze(1)
+    return after_s, next_obs
+
+
+def by_hand(q_policy: torch.Tensor, q_target: torch.Tensor) -> torch.Tensor:
+    """Eq. 8 with (1 - done), written out with loops: q_* [B*N, A] -> y [B]."""
+    y = []
+    for b in range(B):
+        total = 0.0
+        for i in range(N):
+            row = b * N + i
+            total += float(q_target[row, int(q_policy[row].argmax())])
+        y.append(float(REWARD[b]) + (1.0 - float(DONE[b])) * GAMMA * total / N)
+    return torch.tensor(y)
+
+
+# ----------------------------------------------------------------------------- td_targets
+
+def test_td_targets_with_known_q_values(make_spec, monkeypatch):
+    """Q tables per lattice row; policy and target ranks disagree, so max != double-DQN."""
+    spec = make_spec()
+    policy, target = NCA(spec.nca, 4, 2, gen(0)), NCA(spec.nca, 4, 2, gen(1))
+    q_policy = torch.tensor([[1.0, 2.0], [3.0, 0.0], [0.0, 5.0],
+                             [9.0, 1.0], [1.0, 9.0], [2.0, 1.0],
+                             [0.0, 1.0], [4.0, 3.0], [5.0, 6.0]])
+    q_target = torch.tensor([[10.0, -1.0], [7.0, 30.0], [2.0, 4.0],
+                             [5.0, 5.0], [8.0, 1.0], [0.0, 3.0],
+                             [6.0, -6.0], [1.0, 2.0], [3.0, 0.5]])
+    after_s, next_obs = inputs(spec)
+    calls = []
+
+    def fake(params, x, obs, nca, generator, update_noise=0.0):
+        calls.append((x, obs))
+        tables = []
+        for p in range(x.shape[1]):  # identify each population member by its weights
+            if torch.equal(params["hidden_w"][p], policy.params["hidden_w"].detach()):
+                tables.append(q_policy)
+            elif torch.equal(params["hidden_w"][p], target.params["hidden_w"].detach()):
+                tables.append(q_target)
+            else:
+                raise AssertionError("unknown parameter set")
+        return x, torch.stack(tables, dim=1)
+
+    monkeypatch.setattr(ddqn, "run_env_step", fake)
+    y = td_targets(policy, target, after_s, next_obs, REWARD, DONE, GAMMA, N, gen(0))
+    assert len(calls) == 1
+    x, obs = calls[0]
+    for p in range(x.shape[1]):  # both networks look at s' with the lattices after s
+        assert torch.equal(x[:, p], after_s[:, 0]) and torch.equal(obs[:, p], next_obs[:, 0])
+    assert y.shape == (B,)
+    assert torch.allclose(y, by_hand(q_policy, q_target))
+    assert y[1] == REWARD[1]  # terminal: no bootstrap
+    plain_max = REWARD[0] + GAMMA * q_target[:N].max(dim=1).values.mean()
+    assert not torch.isclose(y[0], plain_max)  # it is double DQN, not max over the target
+
+
+def hand_set(nca: NCA, weight: float, bias: float) -> None:
+    """Q(a) = q_scale * (0.5 * weight * x[0 at output cell a] + bias) after one env step.
+
+    Every layer zero: f does nothing, the attention gate is sigmoid(0) = 0.5, and the readout
+    sees channel 0, which the (unclamped) output cells keep from the lattice after s.
+    """
+    with torch.no_grad():
+        for param in nca.params.values():
+            param.zero_()
+        nca.params["readout_w"][0, 0] = weight
+        nca.params["readout_b"][0] = bias
+
+
+@pytest.mark.parametrize("pre", [True, False], ids=["pre", "no-pre"])
+def test_td_targets_with_hand_set_ncas(make_spec, pre):
+    spec = make_spec({"nca": {"pre_process": pre, "post_process": True, "fire_rate": 1.0}})
+    policy, target = NCA(spec.nca, 4, 2, gen(0)), NCA(spec.nca, 4, 2, gen(1))
+    hand_set(policy, 1.0, 0.1)
+    hand_set(target, -1.0, -0.2)  # reversed ranking: double DQN picks the target's worst action
+    after_s, next_obs = inputs(spec, seed=5)
+    rows, cols = policy.output_cells[:, 0], policy.output_cells[:, 1]
+    at_outputs = after_s[:, 0, 0][:, rows, cols]  # channel 0 at the output cells [B*N, A]
+    q = spec.nca.q_scale
+    expected = by_hand(q * (0.5 * at_outputs + 0.1), q * (-0.5 * at_outputs - 0.2))
+    y = td_targets(policy, target, after_s, next_obs, REWARD, DONE, GAMMA, N, gen(3))
+    assert torch.allclose(y, expected, atol=1e-6)
+    assert y[1] == REWARD[1]
+    same_lattices = td_targets(policy, target, after_s, next_obs, REWARD, DONE, GAMMA, N, gen(4))
+    assert torch.allclose(same_lattices, y, atol=1e-6)  # fire rate 1: no dependence on the mask
+
+
+def test_polyak_moves_the_target_by_tau(make_spec):
+    spec = make_spec()
+    policy, target = NCA(spec.nca, 4, 2, gen(0)), NCA(spec.nca, 4, 2, gen(1))
+    before = {k: v.detach().clone() for k, v in target.params.items()}
+    polyak(target, policy, 0.1)
+    for name, param in target.params.items():
+        assert torch.allclose(param, before[name] + 0.1 * (policy.params[name] - before[name]))
+
+
+def test_epsilon_schedule_is_linear(make_spec):
+    d = make_spec({"ddqn": {"eps_start": 1.0, "eps_end": 0.2, "eps_steps": 4}}).ddqn
+    assert [epsilon(s, d) for s in range(7)] == pytest.approx([1.0, 0.8, 0.6, 0.4, 0.2, 0.2, 0.2])
+
+
+# ----------------------------------------------------------------------------- the training loop
+
+def test_loop_logs_and_validates_on_schedule(tiny_spec):
+    calls: list[tuple[int, dict]] = []
+    result = train_ddqn(tiny_spec, 0, fresh_state(tiny_spec), log=lambda s, v: calls.append((s, dict(v))))
+    d = tiny_spec.ddqn
+    assert [s for s, v in calls if records.TRAIN_TD_LOSS in v] == list(range(1, d.steps + 1))
+    assert [s for s, v in calls if records.VALIDATION_SCORE in v] == [3, 6] == result.curve_steps
+    assert [v[records.VALIDATION_SCORE] for _, v in calls if records.VALIDATION_SCORE in v] == result.curve_scores
+    assert len(result.evals) == 2 * d.validate_episodes
+    for step, episode, seed, score, length in result.evals:
+        assert seed >= EVAL_SEED_OFFSET  # never a training seed
+        assert 1 <= length <= tiny_spec.env.max_steps and score == length  # CartPole: steps survived
+    assert set(result.state) == set(result.best_state) == set(fresh_state(tiny_spec))
+    assert result.nonfinite_replaced == 0
+
+
+def test_same_seed_same_run_different_seed_differs(tiny_spec):
+    start = fresh_state(tiny_spec)
+    a = train_ddqn(tiny_spec, 7, start)
+    b = train_ddqn(tiny_spec, 7, start)
+    c = train_ddqn(tiny_spec, 8, start)
+    assert a.curve_steps == b.curve_steps and a.curve_scores == b.curve_scores and a.evals == b.evals
+    assert all(torch.equal(a.state[k], b.state[k]) for k in a.state)
+    assert any(not torch.equal(a.state[k], c.state[k]) for k in a.state)
+    assert [e[2] for e in a.evals] != [e[2] for e in c.evals]  # validation seeds follow the run seed
+    assert all(torch.equal(start[k], fresh_state(tiny_spec)[k]) for k in start)  # input untouched
+
+
+def cartpole_step(state: np.ndarray, action: int) -> tuple[np.ndarray, bool]:
+    env = CartPoleEnv()
+    env.reset(seed=0)
+    env.state = state.astype(np.float64)
+    obs, _, terminated, _, _ = env.step(action)
+    env.close()
+    return obs, terminated
+
+
+def test_stored_transitions_follow_cartpole_physics(make_spec, monkeypatch):
+    """No autoreset transition reaches the memory.
+
+    CartPole's observation is its whole state, so every stored transition must be one Euler step
+    of the physics from its obs under its action. A transition whose next_obs were a fresh reset
+    (the autoreset step of a vector env, or a pool slot read after its reset) would not be. The
+    done flag must be the physics' termination, and no transition may start from a fallen pole.
+    """
+    spec = make_spec({"ddqn": {"steps": 30, "env_pool": 2, "validate_every": 1000}})
+    stored: list[tuple] = []
+    original = ReplayMemory.add
+
+    def record(self, obs, action, reward, next_obs, done):
+        stored.append((np.array(obs), int(action), float(reward), np.array(next_obs), bool(done)))
+        original(self, obs, action, reward, next_obs, done)
+
+    monkeypatch.setattr(ReplayMemory, "add", record)
+    train_ddqn(spec, 0, fresh_state(spec))
+    scale = ENV_INFO["CartPole-v1"].obs_scale.astype(np.float64)
+    limits = CartPoleEnv()
+    x_max, theta_max = limits.x_threshold + 1e-6, limits.theta_threshold_radians + 1e-6
+    assert len(stored) >= spec.ddqn.batch + spec.ddqn.steps
+    for obs, action, reward, next_obs, done in stored:
+        state, reached = obs * scale, next_obs * scale
+        assert abs(state[0]) <= x_max and abs(state[2]) <= theta_max  # not a terminal state
+        physics, fell = cartpole_step(state, action)
+        assert np.allclose(reached, physics, atol=1e-4), (state, action, reached, physics)
+        assert done == fell and reward == 1.0
+    assert sum(t[4] for t in stored) >= 2  # episodes did end during the run
+
+
+@pytest.mark.parametrize("lr", [1e30])
+def test_absurd_learning_rate_raises_training_diverged(make_spec, lr):
+    spec = make_spec({"ddqn": {"lr": lr, "grad_clip": 1e30}})
+    with pytest.raises(records.TrainingDiverged):
+        train_ddqn(spec, 0, fresh_state(spec))
+
+
+def test_nan_in_the_initial_state_raises_training_diverged(make_spec, arch):
+    spec = make_spec({"nca": arch})
+    state = {k: v.detach().clone() for k, v in NCA(spec.nca, 4, 2, gen(0)).params.items()}
+    name = "readout_b" if arch["post_process"] else "update_b"
+    state[name][0] = float("nan")
+    with pytest.raises(records.TrainingDiverged):
+        train_ddqn(spec, 0, state)

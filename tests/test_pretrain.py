@@ -1,0 +1,154 @@
+"""Tests for ncactl.pretrain (METHOD.md section 3), over the architecture x method family."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ncactl import pretrain as pretrain_module
+from ncactl import records
+from ncactl.nca import flat_index, random_lattices, read_outputs
+from ncactl.pretrain import POST_PROCESS_PARAMS, build_nca, mean_target_loss, pretrain, random_positions
+
+
+def logged(spec, seed: int = 0):
+    """Run pre-training, returning (result, [(step, values), ...])."""
+    calls: list[tuple[int, dict]] = []
+    result = pretrain(spec, seed, log=lambda step, values: calls.append((step, dict(values))))
+    return result, calls
+
+
+def steps_with(calls, key: str) -> list[int]:
+    return [step for step, values in calls if key in values]
+
+
+def test_every_method_runs_and_logs_loss_and_xi(make_spec, arch, method):
+    spec = make_spec({"nca": arch, "pretrain": {"method": method}})
+    p = spec.pretrain
+    result, calls = logged(spec)
+    assert steps_with(calls, records.PRETRAIN_LOSS) == list(range(1, p.steps + 1))
+    xi_steps = steps_with(calls, records.PRETRAIN_XI)
+    assert xi_steps == sorted({0, p.steps} | set(range(p.xi_every, p.steps + 1, p.xi_every)))
+    for _, values in calls:
+        for value in values.values():
+            assert value == value and abs(value) < float("inf")
+    last_xi = [v[records.PRETRAIN_XI] for _, v in calls if records.PRETRAIN_XI in v][-1]
+    assert result.final_xi == last_xi >= 0.0
+    assert result.succeeded == (result.final_xi > p.xi_success)
+    assert result.nonfinite_replaced == 0
+    nca = build_nca(spec, 0)
+    assert set(result.state) == set(nca.params)
+    assert all(result.state[k].shape == nca.params[k].shape for k in result.state)
+    assert all(torch.isfinite(v).all() for v in result.state.values())
+
+
+def test_loss_is_task_plus_bound_penalty(make_spec, method):
+    _, calls = logged(make_spec({"pretrain": {"method": method}}))
+    for _, values in calls[1:]:
+        total = values[records.PRETRAIN_TASK_LOSS] + values[records.PRETRAIN_BOUND]
+        assert values[records.PRETRAIN_LOSS] == pytest.approx(total, rel=1e-6)
+
+
+@pytest.mark.parametrize("post", [True, False], ids=["post", "no-post"])
+def test_fresh_mean_target_loss_by_hand(make_spec, post):
+    """A fresh NCA outputs 0 (post-process) or the untouched lattice value: MSE against the mean."""
+    spec = make_spec({"nca": {"post_process": post}})
+    nca = build_nca(spec, 0)
+    x = random_lattices(4, spec.nca, torch.Generator().manual_seed(1)).unsqueeze(1)
+    positions = flat_index(nca.input_cells, spec.nca.width)
+    inputs = torch.Generator().manual_seed(2)
+    twin = torch.Generator().set_state(inputs.get_state())
+    values = torch.rand(4, 1, 4, generator=twin) * 2 - 1
+    target = values.mean(dim=-1)  # [4, 1]
+    before = read_outputs(x, nca.output_cells) if not post else torch.zeros(4, 1, 2)
+    expected = (before - target.unsqueeze(-1)).square().mean()
+    loss, _ = mean_target_loss(nca.stacked(), nca, x, spec.pretrain, positions, inputs,
+                               torch.Generator().manual_seed(3))
+    assert float(loss.detach()) == pytest.approx(float(expected), rel=1e-6)
+
+
+@pytest.mark.parametrize("pre", [True, False], ids=["pre", "no-pre"])
+def test_explicit_does_not_change_the_post_process(make_spec, pre):
+    spec = make_spec({"nca": {"pre_process": pre, "post_process": True}, "pretrain": {"method": "explicit"}})
+    fresh = build_nca(spec, 0).params
+    result, _ = logged(spec)
+    for name in POST_PROCESS_PARAMS:
+        assert torch.equal(result.state[name], fresh[name]), name
+    changed = [n for n in result.state if not torch.equal(result.state[n], fresh[n])]
+    assert "update_w" in changed and "update_b" in changed
+
+
+@pytest.mark.parametrize("method", ["standard", "implicit"])
+@pytest.mark.parametrize("pre", [True, False], ids=["pre", "no-pre"])
+def test_target_methods_train_the_readout(make_spec, method, pre):
+    spec = make_spec({"nca": {"pre_process": pre, "post_process": True}, "pretrain": {"method": method}})
+    fresh = build_nca(spec, 0).params
+    result, _ = logged(spec)
+    assert not torch.equal(result.state["readout_w"], fresh["readout_w"])
+    assert not torch.equal(result.state["readout_b"], fresh["readout_b"])
+
+
+def spy_positions(monkeypatch) -> list[torch.Tensor]:
+    seen: list[torch.Tensor] = []
+    original = pretrain_module.run_steps
+
+    def spy(params, x, values, positions, *args, **kwargs):
+        seen.append(positions.clone())
+        return original(params, x, values, positions, *args, **kwargs)
+
+    monkeypatch.setattr(pretrain_module, "run_steps", spy)
+    return seen
+
+
+@pytest.mark.parametrize("method", ["implicit", "explicit"])
+def test_random_methods_draw_input_positions_off_the_output_cells(make_spec, monkeypatch, arch, method):
+    spec = make_spec({"nca": arch, "pretrain": {"method": method, "xi_every": 100}})
+    nca = build_nca(spec, 0)
+    outputs = set(flat_index(nca.output_cells, spec.nca.width).tolist())
+    seen = spy_positions(monkeypatch)
+    pretrain(spec, 0)
+    assert len(seen) >= spec.pretrain.steps
+    assert {p.shape for p in seen} <= {(spec.pretrain.batch, 4), (8, 4)}  # training, measure_xi
+    for positions in seen:
+        for row in positions.tolist():
+            assert len(set(row)) == 4 and not set(row) & outputs
+            assert all(0 <= cell < 36 for cell in row)
+    assert len({tuple(p.flatten().tolist()) for p in seen}) > 1  # redrawn between steps
+    assert len({tuple(row) for row in seen[-1].tolist()}) > 1  # per lattice
+
+
+def test_standard_uses_the_control_tasks_input_cells(make_spec, monkeypatch):
+    spec = make_spec({"pretrain": {"method": "standard"}})
+    nca = build_nca(spec, 0)
+    fixed = flat_index(nca.input_cells, spec.nca.width)
+    seen = spy_positions(monkeypatch)
+    pretrain(spec, 0)
+    training = [p for p in seen if p.dim() == 1]  # measure_xi's rollouts use [B, K] positions
+    assert len(training) == spec.pretrain.steps
+    assert all(torch.equal(p, fixed) for p in training)
+
+
+def test_random_positions_cover_every_non_output_cell(make_spec):
+    spec = make_spec()
+    nca = build_nca(spec, 0)
+    positions = random_positions(500, 4, nca, torch.Generator().manual_seed(0))
+    outputs = set(flat_index(nca.output_cells, 6).tolist())
+    assert set(positions.flatten().tolist()) == set(range(36)) - outputs
+
+
+def test_same_seed_same_result_different_seed_differs(make_spec, method):
+    spec = make_spec({"pretrain": {"method": method}})
+    a, calls_a = logged(spec, seed=3)
+    b, calls_b = logged(spec, seed=3)
+    c, _ = logged(spec, seed=4)
+    assert calls_a == calls_b
+    assert all(torch.equal(a.state[k], b.state[k]) for k in a.state)
+    assert a.final_xi == b.final_xi
+    assert any(not torch.equal(a.state[k], c.state[k]) for k in a.state)
+
+
+@pytest.mark.parametrize("method", ["standard", "implicit"])
+def test_diverging_pretraining_raises(make_spec, method):
+    spec = make_spec({"pretrain": {"method": method, "lr": 1e30, "steps": 4}})
+    with pytest.raises(records.TrainingDiverged):
+        pretrain(spec, 0)

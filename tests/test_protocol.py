@@ -1,0 +1,203 @@
+"""Protocol, store and CLI wiring end to end on a tiny experiments file (real processes, real files)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from ncactl.cli import app
+from ncactl.protocol import expand, run_jobs
+from ncactl.specs import load_experiments
+from ncactl.store import Store, mirror_to_mlflow, read_run, runs_dataset
+
+TINY_FILE = {
+    "defaults": {
+        "seeds": 2,
+        "env": {"id": "CartPole-v1", "max_steps": 40},
+        "nca": {"height": 6, "width": 6, "channels": 6, "perception_width": 8, "hidden_width": 8,
+                "pre_process_width": 4, "steps": 4},
+        "pretrain": {"steps": 4, "batch": 4, "pool_size": 8, "fresh_per_batch": 1, "corr_steps": 8,
+                     "corr_warmup": 2, "input_period": 4, "xi_every": 2},
+        "ddqn": {"steps": 6, "batch": 4, "lattices": 2, "lattice_pool": 16, "early_memory": 10,
+                 "memory": 50, "validate_every": 3, "validate_episodes": 2, "eps_steps": 4},
+        "es": {"generations": 2, "mu": 4, "episodes": 1},
+    },
+    "variants": {"standard": {"pretrain": {"method": "standard"}},
+                 "implicit": {"pretrain": {"method": "implicit"}},
+                 "explicit": {"pretrain": {"method": "explicit"}},
+                 "ddqn": {"control": "ddqn"}, "es": {"control": "es"},
+                 "new": {}, "old": {"nca": {"pre_process": False, "post_process": False}},
+                 "new-no-pre-process": {"nca": {"pre_process": False}},
+                 "new-no-post-process": {"nca": {"post_process": False}},
+                 "diverging": {"ddqn": {"lr": 1.0e30}}},
+    "experiments": {
+        "table3": {"table": "III", "variants": ["standard", "implicit"], "overrides": {"control": "ddqn"}},
+        "table2": {"table": "II", "variants": ["new", "new-no-pre-process", "new-no-post-process", "old"]},
+        "table5": {"table": "V", "variants": ["ddqn", "es"], "overrides": {"pretrain": {"method": "explicit"}}},
+        "faulty": {"variants": ["standard", "diverging"]},
+    },
+    "scales": {"full": {}, "smoke": {"seeds": 1}},
+}
+
+
+@pytest.fixture
+def tiny_file(tmp_path: Path) -> Path:
+    path = tmp_path / "experiments.yaml"
+    path.write_text(yaml.safe_dump(TINY_FILE))
+    return path
+
+
+def _ncactl(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "ncactl.cli", *args], capture_output=True, text=True, env=env,
+                          timeout=300)
+
+
+def test_protocol_end_to_end_rerun_is_a_no_op_and_force_reruns(tiny_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    jobs = expand(load_experiments(tiny_file), ["table3"], scale="full")
+    first = run_jobs(jobs, store)
+    assert first.count("done") == 4 and not first.failed
+    stamps = {p: store.manifest(p)["finished"] for p in store.run_folders()}
+    again = run_jobs(jobs, store)
+    assert again.count("skipped") == 4 and again.count("done") == 0
+    assert {p: store.manifest(p)["finished"] for p in store.run_folders()} == stamps
+    forced = run_jobs(jobs[:1], store, force=True)
+    assert forced.count("done") == 1
+    changed = [p for p in store.run_folders() if store.manifest(p)["finished"] != stamps[p]]
+    assert len(changed) == 1
+
+
+def test_run_folders_are_complete_and_the_tree_reads_as_one_dataset(tiny_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    run_jobs(expand(load_experiments(tiny_file), ["table5"], scale="full"), store)
+    folders = store.run_folders()
+    assert len(folders) == 4
+    for folder in folders:
+        names = {p.name for p in folder.iterdir()}
+        assert {"spec.json", "manifest.json", "metrics.parquet", "evals.parquet", "model.pt"} <= names
+        manifest = json.loads((folder / "manifest.json").read_text())
+        assert manifest["status"] == "done" and manifest["git_commit"] and manifest["versions"]["torch"]
+        data = read_run(folder)
+        assert set(data["metrics"].columns) == {"stage", "step", "key", "value"}
+        assert (data["evals"]["stage"] == "validation").all() and len(data["evals"]) > 0
+    metrics = runs_dataset(store, "metrics").to_table().to_pandas()
+    assert set(metrics["variant"]) == {"ddqn", "es"} and set(metrics["seed"]) == {0, 1}
+    everything = runs_dataset(store).to_table()
+    expected = sum(pq.read_metadata(p).num_rows for f in folders for p in f.glob("*.parquet"))
+    assert everything.num_rows == expected
+    assert not list(store.runs.rglob(".tmp-*"))
+
+
+def test_shared_pretraining_is_computed_once(tiny_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    experiments = load_experiments(tiny_file)
+    run_jobs(expand(experiments, ["table3"], scale="full", variants=["implicit"]), store)
+    cached = sorted(p.name for p in store.cache.iterdir())
+    run_jobs(expand(experiments, ["table2"], scale="full", variants=["new"]), store)  # same pre-training
+    assert sorted(p.name for p in store.cache.iterdir()) == cached
+
+
+def test_mlflow_mirror_has_one_run_per_job_with_metrics(tiny_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), store)
+    uri = f"sqlite:///{tmp_path / 'results' / 'mlflow.db'}"
+    assert mirror_to_mlflow(store, uri) == 2
+    assert mirror_to_mlflow(store, uri) == 0  # already level
+    mlflow.set_tracking_uri(uri)
+    runs = mlflow.search_runs(search_all_experiments=True)
+    assert len(runs) == 2
+    assert set(runs["tags.variant"]) == {"standard", "implicit"}
+    assert runs["metrics.summary/max_score"].notna().all()
+    assert runs["params.nca.height"].eq("6").all()
+
+
+def test_mlflow_unavailable_warns_and_catches_up_later(tiny_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), store)
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("")
+    with pytest.warns(UserWarning, match="MLflow mirror not updated"):
+        assert mirror_to_mlflow(store, f"sqlite:///{blocker / 'mlflow.db'}") == 0
+    assert len(store.run_folders()) == 2  # Parquet store intact
+    assert mirror_to_mlflow(store, f"sqlite:///{tmp_path / 'ok.db'}") == 2
+
+
+def test_diverging_job_fails_alone_and_the_cli_exits_1(tiny_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    proc = _ncactl("train", "faulty", "--experiments", str(tiny_file), "--results", str(results),
+                   "--scale", "smoke", "--no-mlflow", "--quiet")
+    assert proc.returncode == 1, proc.stderr
+    assert "failed" in proc.stderr and "diverging" in proc.stderr
+    store = Store(results)
+    statuses = {store.manifest(p)["variant"]: store.manifest(p) for p in store.run_folders()}
+    assert statuses["standard"]["status"] == "done"
+    assert statuses["diverging"]["status"] == "failed"
+    assert "TrainingDiverged" in statuses["diverging"]["reason"]
+
+
+@pytest.mark.parametrize("mutation, fragment", [
+    ("experiments:\n  a: [unclosed", "malformed YAML"),
+    ("experiments: {t: {variants: [x]}}\nvariants: {x: {nca: {colour: 1}}}", "nca.colour"),
+    ("experiments: {t: {variants: [x]}}\nvariants: {x: {nca: {height: tall}}}", "nca.height"),
+    ("experiments: {t: {variants: [x]}}\nvariants: {x: {nca: {height: 0}}}", "nca.height"),
+    ("experiments: {t: {variants: [x]}}\nvariants: {x: {nca: {fire_rate: 1.5}}}", "nca.fire_rate"),
+    ("experiments: {t: {variants: [x]}}\nvariants: {x: {seeds: -1}}", "seeds"),
+    ("experiments: {t: {variants: [nope]}}\nvariants: {x: {}}", "nope"),
+])
+def test_bad_spec_files_exit_2_with_one_message(tmp_path: Path, mutation: str, fragment: str) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text(mutation)
+    result = CliRunner().invoke(app, ["train", "t", "--experiments", str(path), "--results", str(tmp_path / "r")])
+    assert result.exit_code == 2
+    assert fragment in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "r").exists() or not list((tmp_path / "r").rglob("manifest.json"))
+
+
+def test_unknown_experiment_missing_run_and_unwritable_results_exit_2(tiny_file: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    result = runner.invoke(app, ["train", "nope", "--experiments", str(tiny_file), "--results", str(tmp_path)])
+    assert result.exit_code == 2 and "unknown experiment 'nope'" in result.output
+    result = runner.invoke(app, ["evaluate", str(tmp_path / "missing"), "--results", str(tmp_path)])
+    assert result.exit_code == 2 and "no run folder" in result.output
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    result = runner.invoke(app, ["train", "table3", "--experiments", str(tiny_file), "--results", str(blocker)])
+    assert result.exit_code == 2 and "not writable" in result.output
+
+
+def test_evaluate_conditions_store_rows_and_gif(tiny_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", variants=["implicit"]), store)
+    folder = store.run_folders()[0]
+    runner = CliRunner()
+    for condition in ("clean", "noisy-update", "damage", "delete-input:2"):
+        result = runner.invoke(app, ["evaluate", str(folder), "--episodes", "2", "--max-steps", "30",
+                                     "--condition", condition, "--results", str(store.root)])
+        assert result.exit_code == 0, result.output
+    rows = pd.read_parquet(folder / "robustness.parquet")
+    assert sorted(rows["condition"].unique()) == ["clean", "damage", "delete-input:2", "noisy-update"]
+    assert (rows.groupby("condition").size() == 2).all()
+    result = runner.invoke(app, ["evaluate", str(folder), "--condition", "delete-input:9", "--results", str(store.root)])
+    assert result.exit_code == 2 and "delete-input" in result.output
+    gif = tmp_path / "episode.gif"
+    result = runner.invoke(app, ["evaluate", str(folder), "--episodes", "1", "--max-steps", "10", "--gif", str(gif),
+                                 "--results", str(store.root)])
+    assert result.exit_code == 0, result.output
+    assert gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_help_lists_every_command() -> None:
+    result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120"})
+    for command in ("pretrain", "train", "evaluate", "ablate", "report", "criticality"):
+        assert command in result.output
