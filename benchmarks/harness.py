@@ -23,12 +23,13 @@ import torch
 
 @dataclass(frozen=True)
 class Timing:
-    """Seconds per call: median over repetitions, and the fastest / slowest repetition."""
+    """Seconds per call: median over repetitions, the fastest / slowest one, the wall median."""
 
     median: float
     low: float
     high: float
     calls: int
+    wall: float
 
     @property
     def spread(self) -> float:
@@ -36,9 +37,16 @@ class Timing:
         return (self.high - self.low) / self.median if self.median else 0.0
 
 
+CPU = time.thread_time
+"""This thread's CPU time: with one torch thread, the cost of the code itself. The wall clock
+also counts the time the scheduler gave to other processes (this 2-core machine is shared), so
+single-thread benchmarks time CPU and keep the wall median beside it."""
+WALL = time.perf_counter
+
+
 def interleaved(cases: dict[str, Callable[[], Any]], *, reps: int = 5, chunk_s: float = 0.05,
-                warmup: int = 2, max_calls: int = 10_000) -> dict[str, Timing]:
-    """Time every case in interleaved rounds; return per-call timings.
+                warmup: int = 2, max_calls: int = 10_000, clock: Callable[[], float] = CPU) -> dict[str, Timing]:
+    """Time every case in interleaved rounds; return per-call timings on ``clock``.
 
     Each case is calibrated to ``chunk_s`` seconds per repetition (at least one call), then
     ``reps`` rounds run every case once each, rotating the order from round to round.
@@ -47,21 +55,24 @@ def interleaved(cases: dict[str, Callable[[], Any]], *, reps: int = 5, chunk_s: 
     for name, fn in cases.items():
         for _ in range(warmup):
             fn()
-        started = time.perf_counter()
+        started = clock()
         fn()
-        one = max(time.perf_counter() - started, 1e-7)
+        one = max(clock() - started, 1e-7)
         calls[name] = max(1, min(max_calls, round(chunk_s / one)))
     samples: dict[str, list[float]] = {name: [] for name in cases}
+    walls: dict[str, list[float]] = {name: [] for name in cases}
     names = list(cases)
     for r in range(reps):
         shift = r % len(names)
         for name in names[shift:] + names[:shift]:
             fn, n = cases[name], calls[name]
-            started = time.perf_counter()
+            wall0, started = time.perf_counter(), clock()
             for _ in range(n):
                 fn()
-            samples[name].append((time.perf_counter() - started) / n)
-    return {name: Timing(statistics.median(s), min(s), max(s), calls[name]) for name, s in samples.items()}
+            samples[name].append((clock() - started) / n)
+            walls[name].append((time.perf_counter() - wall0) / n)
+    return {name: Timing(statistics.median(s), min(s), max(s), calls[name], statistics.median(walls[name]))
+            for name, s in samples.items()}
 
 
 def timed_once(fn: Callable[[], Any]) -> tuple[float, Any]:

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ncactl.layout import io_layout
 from ncactl.specs import NCASpec
 
 Params = dict[str, Tensor]
@@ -91,31 +92,13 @@ def parameter_count(spec: NCASpec, n_slots: int) -> int:
 def io_cells(spec: NCASpec, n_obs: int, n_actions: int) -> tuple[Tensor, Tensor]:
     """Fixed input and output cell positions of a control task.
 
-    Input cells are spread evenly along the ring one cell in from the border (``input_repeat``
-    cells per observation, consecutive cells belonging to one observation spread apart); output
-    cells sit on a small circle around the centre, the first action on the left.
+    See :func:`ncactl.layout.io_layout` for the placement.
 
     Returns:
         inputs: long [n_obs * input_repeat, 2] (row, col); cell k feeds observation k % n_obs.
         outputs: long [n_actions, 2] (row, col); cell a gives the Q-value of action a.
     """
-    h, w = spec.height, spec.width
-    ring = ([(1, c) for c in range(1, w - 1)] + [(r, w - 2) for r in range(2, h - 1)]
-            + [(h - 2, c) for c in range(w - 3, 0, -1)] + [(r, 1) for r in range(h - 3, 1, -1)])
-    n_in = n_obs * spec.input_repeat
-    if n_in > len(ring):
-        raise ValueError(f"a {h}x{w} lattice has room for {len(ring)} input cells, {n_in} needed")
-    inputs = [ring[(k * len(ring)) // n_in] for k in range(n_in)]
-    centre_r, centre_c = (h - 1) / 2, (w - 1) / 2
-    radius = max(1.5, min(h, w) / 5)
-    outputs = []
-    for a in range(n_actions):
-        angle = math.pi + 2 * math.pi * a / n_actions
-        cell = (math.floor(centre_r - radius * math.sin(angle) + 0.5),
-                math.floor(centre_c + radius * math.cos(angle) + 0.5))
-        outputs.append(cell)
-    if len(set(outputs)) < n_actions or set(outputs) & set(inputs):
-        raise ValueError(f"a {h}x{w} lattice is too small for {n_actions} distinct output cells")
+    inputs, outputs = io_layout(spec.height, spec.width, n_obs, n_actions, spec.input_repeat)
     return torch.tensor(inputs, dtype=torch.long), torch.tensor(outputs, dtype=torch.long)
 
 
@@ -127,12 +110,12 @@ def flat_index(cells: Tensor, width: int) -> Tensor:
 # ----------------------------------------------------------------------------- parameters
 
 def init_params(spec: NCASpec, n_slots: int, generator: torch.Generator) -> Params:
-    """Fresh parameters of one NCA: U(+-1/sqrt(fan_in)), last layers (update, readout) zero."""
+    """Fresh parameters of one NCA: weights U(+-1/sqrt(fan_in)); biases and the last layers zero."""
     shapes = _layer_shapes(spec, n_slots, *core_widths(spec, n_slots))
     params = {}
     for name, shape in shapes.items():
-        if name.startswith(("update_", "readout_")):
-            params[name] = torch.zeros(shape)
+        if name.startswith(("update_", "readout_")) or "_b" in name:
+            params[name] = torch.zeros(shape)  # zero biases (Keras's default) keep no gate dead at init
             continue
         weight = shapes[name.replace("_b", "_w")]
         fan_in = math.prod(weight[1:]) if not name.startswith("pre_") else weight[1]
@@ -387,6 +370,8 @@ class LatticePool:
 
     def sample(self, batch: int, fresh: int) -> tuple[Tensor, Tensor]:
         """Return (indices long [batch], lattices [batch, C, H, W]), ``fresh`` of them new."""
+        if batch > len(self):
+            raise ValueError(f"cannot sample {batch} lattices from a pool of {len(self)}")
         index = torch.randperm(len(self), generator=self.generator)[:batch]
         lattices = self.lattices[index].clone()
         if fresh:

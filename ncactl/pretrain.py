@@ -83,7 +83,8 @@ def driven_rollout(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, gene
 
 def measure_xi(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices: int = 8) -> float:
     """xi of the NCA's driven dynamics under one fixed protocol (same lattices, masks, inputs)."""
-    generator, fire = torch_generator(seed, "eval"), torch_generator(seed + 1, "eval")
+    generator = torch_generator(seed, "xi")
+    fire = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
     with torch.no_grad():
         x = random_lattices(lattices, nca.spec, generator).unsqueeze(1)
         _, frames = driven_rollout(params, nca, x, spec, generator, fire)

@@ -23,6 +23,7 @@ STREAMS = (
     "mutation",  # ES crossover and mutation
     "env",  # training environment resets
     "eval",  # validation / evaluation episodes (seeds disjoint from training ones)
+    "xi",  # the fixed protocol that measures xi during pre-training
 )
 
 EVAL_SEED_OFFSET = 2**31

@@ -17,7 +17,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
+from ncactl.layout import io_layout
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+ENV_SHAPES = {"CartPole-v1": (4, 2), "LunarLander-v3": (8, 4)}
+"""(observations, actions) per environment, for validating the lattice layout."""
 
 
 class SpecError(ValueError):
@@ -25,7 +30,7 @@ class SpecError(ValueError):
 
 
 class Spec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class EnvSpec(Spec):
@@ -98,7 +103,7 @@ class DDQNSpec(Spec):
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
     lattice_pool: int = Field(512, ge=1, description="lattice pool size")
-    fresh_lattices: int = Field(1, ge=0, description="fresh random lattices per acting batch")
+    fresh_lattices: int = Field(1, ge=0, description="fresh random lattices per learning batch")
     early_memory: int = Field(1000, ge=1, description="size of the early memory (first transitions)")
     early_fraction: float = Field(0.25, ge=0.0, le=1.0, description="share of each batch drawn from the early memory")
     memory: int = Field(50000, ge=1, description="main replay memory capacity")
@@ -107,6 +112,14 @@ class DDQNSpec(Spec):
     eps_steps: int = Field(1500, ge=1, description="length of the linear epsilon schedule")
     validate_every: int = Field(50, ge=1, description="validation every V optimisation steps")
     validate_episodes: int = Field(3, ge=1, description="episodes per validation point (one jumps by +-100)")
+
+    @model_validator(mode="after")
+    def _pool_fits(self) -> "DDQNSpec":
+        if self.batch * self.lattices > self.lattice_pool:
+            raise ValueError("batch * lattices must not exceed lattice_pool")
+        if self.fresh_lattices > self.batch * self.lattices:
+            raise ValueError("fresh_lattices must not exceed batch * lattices")
+        return self
 
 
 class ESSpec(Spec):
@@ -139,6 +152,15 @@ class RunSpec(Spec):
     pretrain: PretrainSpec = PretrainSpec()
     ddqn: DDQNSpec = DDQNSpec()
     es: ESSpec = ESSpec()
+
+    @model_validator(mode="after")
+    def _cells_fit(self) -> "RunSpec":
+        obs, actions = ENV_SHAPES[self.env.id]
+        try:
+            io_layout(self.nca.height, self.nca.width, obs, actions, self.nca.input_repeat)
+        except ValueError as error:
+            raise ValueError(f"nca.height/nca.width: {error} ({self.env.id})") from None
+        return self
 
     @property
     def arch(self) -> str:
@@ -218,10 +240,13 @@ class Experiments:
             raise SpecError(f"unknown scale {scale!r}; known: {', '.join(self.scale_names)}")
         scale_block = dict(self.raw.scales.get(scale, {}))
         per_env = scale_block.pop("per_env", {}) or {}
+        if not isinstance(per_env, dict) or not all(isinstance(v, dict) for v in per_env.values()):
+            raise SpecError(f"{self.source}: scales.{scale}.per_env: expected a mapping of env id -> overrides")
         merged = deep_merge(self.raw.defaults, entry.overrides)
         merged = deep_merge(merged, self.raw.variants[variant])
         merged = deep_merge(merged, scale_block)
-        env_id = merged.get("env", {}).get("id", EnvSpec().id)
+        env = merged.get("env")
+        env_id = env.get("id", EnvSpec().id) if isinstance(env, dict) else None
         merged = deep_merge(merged, per_env.get(env_id, {}))
         merged.update(experiment=name, variant=variant)
         try:

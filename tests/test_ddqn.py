@@ -9,7 +9,7 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from ncactl import ddqn, records
 from ncactl.ddqn import epsilon, polyak, td_targets, train_ddqn
-from ncactl.envs import ENV_INFO
+from ncactl.envs import ENV_INFO, EnvPool
 from ncactl.nca import NCA, random_lattices
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import EVAL_SEED_OFFSET
@@ -143,11 +143,23 @@ def test_loop_logs_and_validates_on_schedule(tiny_spec):
     assert [s for s, v in calls if records.VALIDATION_SCORE in v] == [3, 6] == result.curve_steps
     assert [v[records.VALIDATION_SCORE] for _, v in calls if records.VALIDATION_SCORE in v] == result.curve_scores
     assert len(result.evals) == 2 * d.validate_episodes
-    for step, episode, seed, score, length in result.evals:
+    for _step, _episode, seed, score, length in result.evals:
         assert seed >= EVAL_SEED_OFFSET  # never a training seed
         assert 1 <= length <= tiny_spec.env.max_steps and score == length  # CartPole: steps survived
     assert set(result.state) == set(result.best_state) == set(fresh_state(tiny_spec))
     assert result.nonfinite_replaced == 0
+
+
+def test_lunarlander_runs_with_returns_as_scores(make_spec):
+    spec = make_spec({"env": {"id": "LunarLander-v3"}, "nca": {"height": 8, "width": 8},
+                      "ddqn": {"env_pool": 2, "steps": 3}})
+    start = {k: v.detach().clone() for k, v in NCA(spec.nca, 8, 4, gen(0)).params.items()}
+    result = train_ddqn(spec, 0, start)
+    assert result.curve_steps == [3]
+    scores = [e[3] for e in result.evals]
+    assert all(1 <= e[4] <= spec.env.max_steps for e in result.evals)
+    assert any(s != e[4] for s, e in zip(scores, result.evals, strict=True))  # a return, not a length
+    assert result.curve_scores == [pytest.approx(sum(scores) / len(scores))]
 
 
 def test_same_seed_same_run_different_seed_differs(tiny_spec):
@@ -179,15 +191,24 @@ def test_stored_transitions_follow_cartpole_physics(make_spec, monkeypatch):
     (the autoreset step of a vector env, or a pool slot read after its reset) would not be. The
     done flag must be the physics' termination, and no transition may start from a fallen pole.
     """
-    spec = make_spec({"ddqn": {"steps": 30, "env_pool": 2, "validate_every": 1000}})
+    # episodes capped at 12 steps and exploration for half the run: both kinds of episode end occur
+    spec = make_spec({"env": {"max_steps": 12},
+                      "ddqn": {"steps": 60, "env_pool": 2, "validate_every": 1000, "eps_steps": 30}})
     stored: list[tuple] = []
-    original = ReplayMemory.add
+    truncations: list[bool] = []
+    add, env_step = ReplayMemory.add, EnvPool.step
 
     def record(self, obs, action, reward, next_obs, done):
         stored.append((np.array(obs), int(action), float(reward), np.array(next_obs), bool(done)))
-        original(self, obs, action, reward, next_obs, done)
+        add(self, obs, action, reward, next_obs, done)
+
+    def spy(self, slot, action):
+        out = env_step(self, slot, action)
+        truncations.append(out[3] and not out[2])
+        return out
 
     monkeypatch.setattr(ReplayMemory, "add", record)
+    monkeypatch.setattr(EnvPool, "step", spy)
     train_ddqn(spec, 0, fresh_state(spec))
     scale = ENV_INFO["CartPole-v1"].obs_scale.astype(np.float64)
     limits = CartPoleEnv()
@@ -199,7 +220,7 @@ def test_stored_transitions_follow_cartpole_physics(make_spec, monkeypatch):
         physics, fell = cartpole_step(state, action)
         assert np.allclose(reached, physics, atol=1e-4), (state, action, reached, physics)
         assert done == fell and reward == 1.0
-    assert sum(t[4] for t in stored) >= 2  # episodes did end during the run
+    assert sum(t[4] for t in stored) >= 2 and sum(truncations) >= 2  # both kinds of episode end
 
 
 @pytest.mark.parametrize("lr", [1e30])

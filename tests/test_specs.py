@@ -10,6 +10,8 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from ncactl.envs import ENV_INFO
+from ncactl.nca import io_cells, parameter_count
 from ncactl.specs import (
     Experiments,
     RunSpec,
@@ -80,6 +82,14 @@ def test_experiments_file_loads_and_every_job_resolves(tmp_path):
                 assert isinstance(spec, RunSpec)
                 assert (spec.experiment, spec.variant) == (name, variant)
             assert len({spec_hash(s) for s in resolved}) == len(variants)
+            counts = []
+            for spec in resolved:  # every job can build its NCA and fill its learning batches
+                info = ENV_INFO[spec.env.id]
+                io_cells(spec.nca, info.obs_dim, info.n_actions)
+                assert spec.ddqn.batch * spec.ddqn.lattices <= spec.ddqn.lattice_pool
+                assert spec.ddqn.fresh_lattices <= spec.ddqn.batch * spec.ddqn.lattices
+                counts.append(parameter_count(spec.nca, info.obs_dim))
+            assert max(counts) <= 1.15 * min(counts), (name, scale, counts)  # variants compare fairly
 
 
 # ----------------------------------------------------------------------------- resolution order
@@ -281,7 +291,8 @@ def test_flatten():
 FIELDS = {
     "nca.fire_rate": (st.one_of(st.floats(max_value=0.0, allow_nan=False), st.floats(min_value=1.0, exclude_min=True)),
                       st.floats(min_value=1e-6, max_value=1.0)),
-    "nca.height": (st.integers(max_value=2), st.integers(min_value=3, max_value=64)),
+    # in range: tall enough that LunarLander's 8 input and 4 output cells fit (the layout check)
+    "nca.height": (st.integers(max_value=2), st.integers(min_value=10, max_value=64)),
     "seeds": (st.integers(max_value=0), st.integers(min_value=1, max_value=1000)),
     "ddqn.gamma": (st.one_of(st.floats(max_value=0.0, allow_nan=False), st.floats(min_value=1.0, exclude_min=True)),
                    st.floats(min_value=1e-6, max_value=1.0)),
@@ -329,19 +340,41 @@ def test_random_in_range_values_resolve(data, path):
 
 # ----------------------------------------------------------------------------- known gaps
 
-@pytest.mark.xfail(strict=True, reason="bug: inf passes gt/ge-only numeric fields (allow_inf_nan)")
 @pytest.mark.parametrize("block", [{"ddqn": {"lr": float("inf")}}, {"nca": {"init_range": float("inf")}},
                                    {"nca": {"bound": float("inf")}}])
 def test_infinite_values_are_rejected(tmp_path, block):
     error_of(tmp_path, with_({"defaults": block}))
 
 
-@pytest.mark.xfail(strict=True, reason="bug: DDQN batch * lattices > lattice_pool not validated")
 def test_lattice_pool_smaller_than_a_learning_batch_is_a_spec_error(tmp_path):
     error_of(tmp_path, with_({"defaults": {"ddqn": {"batch": 32, "lattices": 2, "lattice_pool": 16}}}))
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the I/O layout is only checked when the NCA is built")
 def test_lattice_too_small_for_the_env_is_a_spec_error(tmp_path):
     error_of(tmp_path, with_({"defaults": {"nca": {"height": 6, "width": 6}}}))  # 'lunar' needs 8 inputs + 4 outputs
 
+
+
+@pytest.mark.parametrize(("where", "block"), [
+    ("defaults", {"env": 5}),
+    ("scales", {"smoke": {"per_env": ["LunarLander-v3"]}}),
+    ("scales", {"smoke": {"per_env": {"LunarLander-v3": 5}}}),
+])
+def test_malformed_env_blocks_give_spec_error(tmp_path, where, block):
+    error_of(tmp_path, with_({where: block}))
+
+
+JUNK = st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan=False), st.text(max_size=5),
+                 st.lists(st.integers(), max_size=2), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(path=st.sampled_from(["nca.height", "nca.fire_rate", "nca.perception", "nca.pre_process", "seeds",
+                             "ddqn.batch", "pretrain.method", "es.mu", "control", "nca"]),
+       value=JUNK)
+def test_any_value_resolves_or_gives_spec_error(path, value):
+    """Whatever a user writes at a field, loading never fails with anything but SpecError."""
+    try:
+        load_text(with_({"defaults": nested(path, value)}))
+    except SpecError as error:
+        assert path.split(".")[0] in str(error)
