@@ -103,7 +103,7 @@ def gradients(learner: Learner, loss_fn, x: Tensor) -> tuple[float, dict[str, Te
     loss, _ = loss_fn(x)
     names = list(learner.policy.params)
     grads = torch.autograd.grad(loss, [learner.policy.params[k] for k in names])
-    return float(loss), dict(zip(names, grads, strict=True))
+    return float(loss.detach()), dict(zip(names, grads, strict=True))
 
 
 def equality(spec: RunSpec) -> dict:
@@ -172,7 +172,7 @@ def profile_step(spec: RunSpec, steps: int = 3) -> dict[str, float]:
             for child in walk_children:
                 walk(child)
     total = sum(totals.values())
-    top = prof.key_averages().table(sort_by="cpu_time_total", row_limit=15)
+    top = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15)
     return {"fractions": {k: v / total for k, v in sorted(totals.items(), key=lambda kv: -kv[1])},
             "step_ms_under_profiler": total / steps / 1e3, "top_ops": top}
 

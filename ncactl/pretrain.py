@@ -36,6 +36,7 @@ POST_PROCESS_PARAMS = ("squeeze_w", "squeeze_b", "expand_w", "expand_b", "readou
 class PretrainResult:
     state: dict[str, Tensor]
     final_xi: float
+    final_loss: float  # mean task loss over the last 50 steps (NaN without steps)
     succeeded: bool
     nonfinite_replaced: int
 
@@ -136,6 +137,7 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
     fixed_positions = flat_index(nca.input_cells, nspec.width)
     xi = measure_xi(nca.stacked(), nca, p, seed)
     log(0, {records.PRETRAIN_XI: xi})
+    task_losses: list[float] = []
     for step in range(1, p.steps + 1):
         index, lattices = pool.sample(p.batch, p.fresh_per_batch)
         x = lattices.unsqueeze(1)
@@ -161,7 +163,9 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
         if step % p.xi_every == 0 or step == p.steps:
             xi = measure_xi(nca.stacked(), nca, p, seed)
             values[records.PRETRAIN_XI] = xi
+        task_losses.append(values[records.PRETRAIN_TASK_LOSS])
         log(step, values)
         progress(step, p.steps)
+    final_loss = sum(task_losses[-50:]) / len(task_losses[-50:]) if task_losses else float("nan")
     state = {name: param.detach().clone() for name, param in nca.params.items()}
-    return PretrainResult(state, xi, xi > p.xi_success, pool.nonfinite_replaced)
+    return PretrainResult(state, xi, final_loss, xi > p.xi_success, pool.nonfinite_replaced)

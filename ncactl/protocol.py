@@ -94,7 +94,7 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
         if cached is None:
             inner = RunRecorder()
             result = pretrain(job.spec, job.seed, inner.logger("pretrain"), progress)
-            info = {"final_xi": result.final_xi, "succeeded": result.succeeded,
+            info = {"final_xi": result.final_xi, "final_loss": result.final_loss, "succeeded": result.succeeded,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,
                     "method": job.spec.pretrain.method}
             cached = store.commit_pretrain(key, _tensor_bytes(result.state), inner.metrics_frame(), info)
@@ -113,7 +113,7 @@ def run_summary(spec: RunSpec, curve_steps: list[int], curve_scores: list[float]
     summary = curve_metrics(np.asarray(curve_steps), np.asarray(curve_scores), spec.env.id)
     summary.update(env=spec.env.id, arch=spec.arch, pretrain=spec.pretrain.method,
                    control=spec.control if spec.stage == "train" else "none",
-                   pretrain_xi=pretrain_info.get("final_xi"),
+                   pretrain_xi=pretrain_info.get("final_xi"), pretrain_loss=pretrain_info.get("final_loss"),
                    pretrain_succeeded=pretrain_info.get("succeeded"))
     return summary
 

@@ -287,3 +287,20 @@ def test_write_report_without_evals(tmp_path):
 def test_report_never_imports_torch():
     code = "import sys, ncactl.report; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_pretrain_table_on_a_hand_built_store() -> None:
+    from ncactl.report.tables import pretrain_table
+
+    frame = pd.DataFrame({
+        "experiment": ["pre"] * 5, "variant": ["implicit", "implicit", "explicit", "explicit", "explicit"],
+        "seed": [0, 1, 0, 1, 2], "status": ["done"] * 4 + ["failed"], "control": ["none"] * 5,
+        "pretrain_loss": [0.1, 0.3, 0.5, 0.7, 9.0], "pretrain_xi": [1.0, 3.0, 2.0, 4.0, 99.0],
+        "pretrain_succeeded": [False, True, True, True, False],
+    })
+    table = pretrain_table(frame, "pre", ["implicit", "explicit"]).set_index("variant")
+    assert table.loc["implicit", "runs"] == 2 and table.loc["explicit", "runs"] == 2  # failed run left out
+    assert table.loc["implicit", "final loss"] == pytest.approx(0.2)
+    assert table.loc["explicit", "final xi"] == pytest.approx(3.0)
+    assert table.loc["explicit", "xi std"] == pytest.approx(2 ** 0.5)
+    assert table.loc["implicit", "xi success %"] == 50.0 and table.loc["explicit", "xi success %"] == 100.0

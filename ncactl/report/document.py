@@ -17,7 +17,7 @@ import pandas as pd
 
 from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves
 from ncactl.report.paper import THRESHOLDS, paper_note
-from ncactl.report.tables import TABLE_NOTE, experiment_table, to_markdown, write_table
+from ncactl.report.tables import TABLE_NOTE, experiment_table, pretrain_table, to_markdown, write_table
 
 __all__ = ["write_report"]
 
@@ -161,6 +161,16 @@ def _experiment_section(
     if len(runs) == 0:
         return lines + [f"No runs stored for experiment `{name}` yet.", ""]
     variants = list(info.get("variants") or sorted(runs["variant"].unique()))
+    if "control" in runs and (runs["control"] == "none").all():
+        table = pretrain_table(summaries, name, variants)
+        slug = _slug(name)
+        caption = (f"{title}. Final pre-training task loss (mean of the last 50 steps; 1/xi for explicit), "
+                   "final correlation length xi (fixed measurement protocol), and the share of runs whose "
+                   "final xi exceeds the spec's success threshold.")
+        write_table(table, tables_dir, f"table_{slug}", caption=caption)
+        return lines + [f"**{label}.** {caption}", "", to_markdown(table),
+                        f"Files: [md](tables/table_{slug}.md), [csv](tables/table_{slug}.csv), "
+                        f"[tex](tables/table_{slug}.tex).", ""]
     table = experiment_table(
         summaries,
         name,

@@ -44,6 +44,10 @@ TABLE_COLUMNS = [
 
 # Display format per column (Markdown / LaTeX); CSV keeps full values.
 _FORMATS = {
+    "final loss": "{:.4f}",
+    "final xi": "{:.2f}",
+    "xi std": "{:.2f}",
+    "xi success %": "{:.0f}",
     "propensity %": "{:.0f}",
     "success %": "{:.0f}",
     "average": "{:.1f}",
@@ -239,3 +243,23 @@ def write_table(
     df.to_csv(paths["csv"], index=False, float_format="%.6g", lineterminator="\n")
     paths["tex"].write_text(to_latex(df, caption=caption, label=f"tab:{name}"), encoding="utf-8")
     return paths
+
+
+def pretrain_table(summaries: pd.DataFrame, experiment: str, variants: Sequence[str] | None = None) -> pd.DataFrame:
+    """One row per pre-training method: runs, final task loss and xi (mean, std), success %.
+
+    Success is the spec's criterion (final xi above ``xi_success``), meaningful for explicit runs.
+    """
+    runs = summaries[(summaries["experiment"] == experiment) & (summaries["status"] == "done")]
+    rows = []
+    for variant in variants or sorted(runs["variant"].unique()):
+        group = runs[runs["variant"] == variant]
+        loss = pd.to_numeric(group.get("pretrain_loss", pd.Series(dtype=float)), errors="coerce")
+        xi = pd.to_numeric(group.get("pretrain_xi", pd.Series(dtype=float)), errors="coerce")
+        flags = group.get("pretrain_succeeded", pd.Series(dtype=bool)).astype(bool)
+        rows.append({"variant": variant, "runs": len(group),
+                     "final loss": loss.mean() if len(loss) else np.nan,
+                     "final xi": xi.mean() if len(xi) else np.nan,
+                     "xi std": xi.std(ddof=1) if len(xi) > 1 else np.nan,
+                     "xi success %": 100.0 * flags.mean() if len(flags) else np.nan})
+    return pd.DataFrame(rows)
