@@ -21,7 +21,7 @@ defaults:
     bound_weight: 100.0          # Variengien: weight 100
     q_scale: 10.0                # ours: Q = 10 x last channel keeps Q (<= 20 at gamma 0.95) inside the bound
   pretrain:
-    steps: 1000                  # ours: feasibility prototype; 3000 did better (see scale 'long')
+    steps: 3000                  # ours: implicit task loss 0.046 after 1000 steps, 0.002 after 3000 (measured, seed 0)
     batch: 32
     pool_size: 256
     fresh_per_batch: 4

@@ -8,7 +8,11 @@ Python loop over the N lattice configurations, each a batch of B; the target is 
 the lattices of the per-lattice targets (eq. 8 is linear in that mean) and the loss is the
 same sum over lattices of the mean squared TD error, so both compute the same gradients.
 
-Candidate: the folded step with ``benchmarks.fast_nca`` patched in (cells-last lattices).
+Candidates: the folded step with ``benchmarks.fast_nca`` patched in (cells-last lattices); the
+folded step with the Double-DQN target computed by two P = 1 passes (policy, then target)
+instead of one population-of-two pass (:func:`td_targets_separate`; it draws the fire masks of
+the two networks in two calls instead of one, so with fire_rate < 1 its random stream differs
+from ncactl's); and both together.
 Equality: with ``fire_rate = 1.0`` and the same lattices, loss and every gradient must agree.
 """
 
@@ -27,6 +31,23 @@ from benchmarks.harness import LoadMonitor, Result, interleaved
 from ncactl.ddqn import polyak, td_targets
 from ncactl.nca import NCA, LatticePool, bound_penalty, run_env_step
 from ncactl.specs import RunSpec
+
+
+def td_targets_separate(policy: NCA, target: NCA, after_s: Tensor, next_obs: Tensor, reward: Tensor,
+                        done: Tensor, gamma: float, n_lattices: int, generator: torch.Generator) -> Tensor:
+    """``ncactl.ddqn.td_targets`` with policy and target stepped one after the other (P = 1 each).
+
+    A population of two runs its 3x3 perception as a grouped conv (groups=2) and its 1x1 layers
+    as batched matmuls; two plain P = 1 passes use oneDNN's ungrouped kernels.
+    """
+    with torch.no_grad():
+        _, q_policy = run_env_step({k: v.detach().unsqueeze(0) for k, v in policy.params.items()},
+                                   after_s, next_obs, policy, generator)
+        _, q_target = run_env_step({k: v.detach().unsqueeze(0) for k, v in target.params.items()},
+                                   after_s, next_obs, policy, generator)
+        greedy = q_policy[:, 0].argmax(dim=-1, keepdim=True)
+        q_next = q_target[:, 0].gather(1, greedy).view(-1, n_lattices).mean(dim=1)
+        return reward + (1.0 - done) * gamma * q_next
 
 
 class Learner:
@@ -56,15 +77,15 @@ class Learner:
     def sample(self) -> tuple[Tensor, Tensor]:
         return self.lattices.sample(self.d.batch * self.d.lattices, self.d.fresh_lattices)
 
-    def folded_loss(self, x: Tensor) -> tuple[Tensor, Tensor]:
+    def folded_loss(self, x: Tensor, targets=td_targets) -> tuple[Tensor, Tensor]:
         """ncactl.ddqn's loss: x [B*N, C, H, W] (row b*N + i) -> (loss, lattices after s)."""
         d, n = self.d, self.d.lattices
         after_s, q = run_env_step(self.policy.stacked(), x.unsqueeze(1),
                                   self.obs.repeat_interleave(n, 0).unsqueeze(1), self.policy, self.fire)
         q_taken = q[:, 0].gather(1, self.action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
-        q_star = td_targets(self.policy, self.target, after_s.detach(),
-                            self.next_obs.repeat_interleave(n, 0).unsqueeze(1), self.reward, self.done,
-                            d.gamma, n, self.fire)
+        q_star = targets(self.policy, self.target, after_s.detach(),
+                         self.next_obs.repeat_interleave(n, 0).unsqueeze(1), self.reward, self.done,
+                         d.gamma, n, self.fire)
         td_loss = (q_taken - q_star.unsqueeze(1)).square().mean(dim=0).sum()
         return td_loss + bound_penalty(after_s, self.spec.nca), after_s[:, 0]
 
@@ -84,6 +105,9 @@ class Learner:
         bound = sum(bound_penalty(a, self.spec.nca) for a in afters) / n
         after_s = torch.stack([a[:, 0] for a in afters], dim=1).flatten(0, 1)  # back to row b*N + i
         return td_loss + bound, after_s
+
+    def separate_loss(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        return self.folded_loss(x, td_targets_separate)
 
     def step(self, loss_fn: Callable[[Tensor], tuple[Tensor, Tensor]]) -> float:
         """One optimisation step as train_ddqn takes it (the acting half is not timed here)."""
@@ -113,7 +137,8 @@ def equality(spec: RunSpec) -> dict:
     _, x = learner.sample()
     ref_loss, ref = gradients(learner, learner.folded_loss, x)
     out = {}
-    for name, fn in (("loop", learner.loop_loss), ("fast_nca", learner.folded_loss)):
+    for name, fn in (("loop", learner.loop_loss), ("fast_nca", learner.folded_loss),
+                     ("separate_targets", learner.separate_loss)):
         if name == "fast_nca":
             with fast_nca.patched():
                 loss, grads = gradients(learner, fn, x)
@@ -178,7 +203,7 @@ def profile_step(spec: RunSpec, steps: int = 3) -> dict[str, float]:
 
 
 def run(spec: RunSpec, *, reps: int = 5, with_profile: bool = True) -> tuple[list[Result], dict]:
-    learners = {name: Learner(spec) for name in ("folded", "loop", "fast")}
+    learners = {name: Learner(spec) for name in ("folded", "loop", "fast", "separate", "separate_fast")}
 
     def folded():
         learners["folded"].step(learners["folded"].folded_loss)
@@ -190,9 +215,17 @@ def run(spec: RunSpec, *, reps: int = 5, with_profile: bool = True) -> tuple[lis
         with fast_nca.patched():
             learners["fast"].step(learners["fast"].folded_loss)
 
+    def separate():
+        learners["separate"].step(learners["separate"].separate_loss)
+
+    def separate_fast():
+        with fast_nca.patched():
+            learners["separate_fast"].step(learners["separate_fast"].separate_loss)
+
     checks = equality(spec)
     with LoadMonitor() as load:
-        timings = interleaved({"folded": folded, "loop": loop, "fast": fast}, reps=reps, chunk_s=0.3, warmup=1)
+        timings = interleaved({"folded": folded, "loop": loop, "fast": fast, "separate": separate,
+                               "separate_fast": separate_fast}, reps=reps, chunk_s=0.3, warmup=1)
     d = spec.ddqn
     shape = f"B={d.batch} transitions x N={d.lattices} lattices, {spec.nca.height}x{spec.nca.width}x{spec.nca.channels}, {spec.nca.steps} NCA steps"
     info = {"equality": checks, "other_cores_busy": load.other_cores, "shape": shape,
@@ -207,4 +240,14 @@ def run(spec: RunSpec, *, reps: int = 5, with_profile: bool = True) -> tuple[lis
                goal=3.0, note=f"candidate: folded + cells-last lattices; grad rel diff {checks['fast_nca']['grad_max_rel_diff']:.1e}"),
         Result("ddqn_step_fast_nca_vs_folded", timings["fast"].median, "s", timings["folded"].median,
                ratio=timings["folded"].median / timings["fast"].median, note="candidate speed-up over ncactl as is"),
+        Result("ddqn_step_separate_targets_vs_folded", timings["separate"].median, "s", timings["folded"].median,
+               ratio=timings["folded"].median / timings["separate"].median,
+               note=f"candidate: td_targets as two P=1 passes; grad rel diff "
+                    f"{checks['separate_targets']['grad_max_rel_diff']:.1e}"),
+        Result("ddqn_step_separate_targets_fast_nca_vs_folded", timings["separate_fast"].median, "s",
+               timings["folded"].median, ratio=timings["folded"].median / timings["separate_fast"].median,
+               note="candidate: both"),
+        Result("ddqn_step_best_candidate_vs_loop", min(timings[k].median for k in ("fast", "separate", "separate_fast")),
+               "s", ref, ratio=ref / min(timings[k].median for k in ("fast", "separate", "separate_fast")), goal=3.0,
+               note="fastest exact candidate against the loop reference"),
     ], info

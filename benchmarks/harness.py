@@ -49,12 +49,16 @@ def interleaved(cases: dict[str, Callable[[], Any]], *, reps: int = 5, chunk_s: 
     """Time every case in interleaved rounds; return per-call timings on ``clock``.
 
     Each case is calibrated to ``chunk_s`` seconds per repetition (at least one call), then
-    ``reps`` rounds run every case once each, rotating the order from round to round.
+    ``reps`` rounds run every case once each, rotating the order from round to round. With
+    ``chunk_s <= 0`` every repetition is one call and there is no calibration call.
     """
     calls = {}
     for name, fn in cases.items():
         for _ in range(warmup):
             fn()
+        if chunk_s <= 0:
+            calls[name] = 1
+            continue
         started = clock()
         fn()
         one = max(clock() - started, 1e-7)
@@ -225,10 +229,13 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def write_json(results: list[Result], machine: dict[str, Any], path: Path) -> None:
-    """Write ``{name: {...}, "_machine": {...}}`` atomically."""
+def write_json(results: list[Result], machine: dict[str, Any], path: Path,
+               details: dict[str, Any] | None = None) -> None:
+    """Write ``{name: {...}, "_machine": {...}, "_details": {...}}`` atomically."""
     data: dict[str, Any] = {r.name: r.as_json() for r in results}
     data["_machine"] = machine
+    if details:
+        data["_details"] = details
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")

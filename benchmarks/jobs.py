@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import contextlib
+import statistics
 import tempfile
 import time
 import warnings
@@ -21,7 +22,7 @@ from pathlib import Path
 from benchmarks.harness import WALL, LoadMonitor, Result, interleaved
 from ncactl import protocol
 from ncactl.specs import Experiments
-from ncactl.store import Store, mirror_to_mlflow
+from ncactl.store import Store, git_commit, mirror_to_mlflow, package_versions
 
 
 @contextlib.contextmanager
@@ -46,12 +47,14 @@ def timed_store(spent: list[float]):
 
 
 def run(experiments: Experiments, scratch: Path, *, experiment: str = "table3", seeds: int = 4,
-        reps: int = 2) -> tuple[list[Result], dict]:
+        reps: int = 3) -> tuple[list[Result], dict]:
     jobs = protocol.expand(experiments, [experiment], scale="smoke", seeds=seeds)
     counter = iter(range(10_000))
     store_share: list[tuple[float, float]] = []  # (seconds in the store, wall) per workers=1 rep
     stores: dict[str, Path] = {}
     outcomes: dict[str, list[str]] = {}
+    job_walls: dict[str, list[float]] = {}
+    commits: list[int] = []
 
     def fresh(tag: str) -> Store:
         root = scratch / f"{tag}-{next(counter)}"
@@ -70,11 +73,14 @@ def run(experiments: Experiments, scratch: Path, *, experiment: str = "table3", 
         with timed_store(spent):
             summary = protocol.run_jobs(jobs, fresh("w1"), workers=1)
         store_share.append((sum(spent), time.perf_counter() - started))
+        commits.append(len(spent))
         outcomes["w1"] = [o.status for o in summary.outcomes]
+        job_walls.setdefault("w1", []).append(sum(o.wall_s for o in summary.outcomes))
 
     def two_workers():
         summary = protocol.run_jobs(jobs, fresh("w2"), workers=2)
         outcomes["w2"] = [o.status for o in summary.outcomes]
+        job_walls.setdefault("w2", []).append(sum(o.wall_s for o in summary.outcomes))
 
     loads = {}
     timings = {}
@@ -83,8 +89,7 @@ def run(experiments: Experiments, scratch: Path, *, experiment: str = "table3", 
             t = interleaved({name: fn}, reps=1, chunk_s=0.0, warmup=0, clock=WALL)[name]
         timings.setdefault(name, []).append(t.median)
         loads.setdefault(name, []).append(load.other_cores)
-    w1 = sorted(timings["w1"])[len(timings["w1"]) // 2]
-    w2 = sorted(timings["w2"])[len(timings["w2"]) // 2]
+    w1, w2 = statistics.median(timings["w1"]), statistics.median(timings["w2"])
     in_store, store_wall = sorted(store_share, key=lambda s: s[0] / s[1])[len(store_share) // 2]
 
     # MLflow mirror into a fresh SQLite store: one run (fixed cost), then the protocol's runs
@@ -100,12 +105,16 @@ def run(experiments: Experiments, scratch: Path, *, experiment: str = "table3", 
         added = mirror_to_mlflow(Store(stores["w1"]), uri)
         runs_s = time.perf_counter() - started
     mirror_warnings = [str(w.message) for w in caught if "MLflow" in str(w.message)]
+    parts = interleaved({"package_versions": package_versions, "git_commit": git_commit}, reps=3, chunk_s=0.05,
+                        warmup=1, clock=WALL)
 
     n_jobs = len(jobs)
     info = {"experiment": experiment, "scale": "smoke", "jobs": n_jobs, "w1_s": timings["w1"], "w2_s": timings["w2"],
             "other_cores_busy": loads, "outcomes": outcomes, "store_s": in_store, "store_wall_s": store_wall,
             "mirror_fixed_s": fixed_s, "mirror_first_added": first, "mirror_runs_s": runs_s,
-            "mirror_added": added, "mirror_warnings": mirror_warnings}
+            "mirror_added": added, "mirror_warnings": mirror_warnings,
+            "sum_of_job_walls_s": job_walls, "commits_per_run": commits[0] if commits else 0,
+            "commit_parts_s": {k: v.median for k, v in parts.items()}}
     busy = max(loads["w2"])
     load_note = (f"other processes kept {busy:.2f} cores busy during workers=2"
                  + (" (the 2 workers did not have the machine to themselves)" if busy > 0.25 else ""))

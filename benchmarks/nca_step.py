@@ -343,12 +343,12 @@ class Measured:
 IN_CONTEXT = ("learned: ncactl run_env_step, per NCA step", "learned: run_env_step + fast_nca, per NCA step")
 
 
-def run(spec: NCASpec, peak_gflops: float, *, reps: int = 5, chunk_s: float = 0.04, use_compile: bool = True,
-        log: Callable[[str], None] = print) -> tuple[list[Result], list[Measured], dict]:
+def run(spec: NCASpec, *, reps: int = 5, chunk_s: float = 0.04, use_compile: bool = True,
+        log: Callable[[str], None] = print) -> tuple[list[Measured], dict]:
     """Measure every candidate at every batch size, forward and forward+backward.
 
     Returns:
-        (goal rows, every measurement, info: compile times, background load, candidate rows).
+        (every measurement, info: compile times, background load).
     """
     generator = torch.Generator().manual_seed(0)
     learned = random_params(spec.model_copy(update={"perception": "learned"}), generator)
@@ -404,6 +404,11 @@ def run(spec: NCASpec, peak_gflops: float, *, reps: int = 5, chunk_s: float = 0.
                                              is_exact(diff, relative)))
     info["other_cores_busy"] = load.other_cores
     info["wall_s"] = load.wall_s
+    return measured, info
+
+
+def candidate_rows(measured: list[Measured], peak_gflops: float) -> list[Result]:
+    """One JSON entry per candidate measurement (reference = the naive sobel step)."""
     naive = {(m.batch, m.backward): m for m in measured if m.name.startswith("sobel: ncactl")}
     rows = []
     for m in measured:
@@ -416,8 +421,7 @@ def run(spec: NCASpec, peak_gflops: float, *, reps: int = 5, chunk_s: float = 0.
                                   "peak_fraction": m.flops / m.seconds / 1e9 / peak_gflops,
                                   "max_abs_diff": m.diff, "max_rel_diff": m.relative, "exact": m.exact,
                                   "spread": m.spread, "us_per_call": m.seconds * 1e6}))
-    info["candidates"] = rows
-    return summary_rows(measured, peak_gflops), measured, info
+    return rows
 
 
 def best(measured: list[Measured], batch: int, backward: bool, family: str) -> Measured:

@@ -149,6 +149,10 @@ def run(spec: NCASpec, *, members: int = 40, episodes: int = 2, max_steps: int =
             "max_abs_score_diff": {k: float(np.abs(last[k] - ref_scores).max()) for k in mismatches},
             "other_cores_busy": load.other_cores,
             "seconds": {k: v.median for k, v in timings.items()},
+            "seconds_per_lattice_env_step": {
+                "one_by_one": timings["one_by_one"].median / sum(ref_scores[:, p].max() * episodes for p in range(members)),
+                "batched": timings["batched"].median / (longest * episodes * members),
+                "compacting": timings["compacting"].median / useful},
             "wall_seconds": {k: v.wall for k, v in timings.items()}}
     ref = timings["one_by_one"].median
     note = (f"P={members} x E={episodes}, max_steps {max_steps}, fire_rate 1.0; episodes whose score differs from "

@@ -36,8 +36,8 @@ def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]
         payload = torch.load(load_model_bytes(folder), weights_only=True)
         spec = RunSpec.model_validate(payload["spec"])
         state = payload["best_state" if weights == "best" and "best_state" in payload else "state"]
-    except (RuntimeError, KeyError, ValueError) as error:
-        raise StoreError(f"{folder / 'model.pt'} is corrupt: {error}") from None
+    except Exception as error:  # torch.load raises many kinds (UnpicklingError, EOFError, ...)
+        raise StoreError(f"{folder / 'model.pt'} is corrupt: {type(error).__name__}: {str(error)[:200]}") from None
     info = env_info(spec.env.id)
     nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch.Generator().manual_seed(0))
     nca.params.load_state_dict(state)

@@ -334,41 +334,46 @@ def mirror_to_mlflow(store: Store, uri: str | None = None) -> int:
     """
     uri = uri or f"sqlite:///{(store.root / 'mlflow.db').resolve()}"
     try:
-        import mlflow
-        from mlflow.entities import Metric, Param, RunTag
-        from mlflow.tracking import MlflowClient
-
-        client = MlflowClient(tracking_uri=uri)
-        added = 0
-        for folder in store.run_folders():
-            manifest = store.manifest(folder)
-            if not manifest:
-                continue
-            name = f"ncactl/{manifest['experiment']}"
-            experiment = client.get_experiment_by_name(name)
-            experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
-            existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'", max_results=1)
-            if existing:
-                continue
-            data = read_run(folder)
-            run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
-            tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
-            params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
-            metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
-                       for row in data["metrics"].itertuples() if pd.notna(row.value)]
-            for key, value in (manifest.get("summary") or {}).items():
-                if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
-                    metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
-            client.log_batch(run.info.run_id, tags=tags)
-            for start in range(0, len(params), 100):
-                client.log_batch(run.info.run_id, params=params[start:start + 100])
-            for start in range(0, len(metrics), 1000):
-                client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
-            client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
-            added += 1
-        del mlflow
-        return added
+        store.locks.mkdir(parents=True, exist_ok=True)
+        with filelock.FileLock(store.locks / "mlflow.lock", timeout=600):
+            return _mirror(store, uri)
     except Exception as error:  # the mirror must never cost a stored run
         warnings.warn(f"MLflow mirror not updated ({type(error).__name__}: {error}); "
-                      f"the Parquet store is complete, rerun with --sync-mlflow later", stacklevel=2)
+                      f"the Parquet store is complete, rerun `ncactl sync` later", stacklevel=2)
         return 0
+
+
+def _mirror(store: Store, uri: str) -> int:
+    """Add every stored run that the MLflow store lacks (one process at a time: see the lock)."""
+    from mlflow.entities import Metric, Param, RunTag
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    added = 0
+    for folder in store.run_folders():
+        manifest = store.manifest(folder)
+        if not manifest:
+            continue
+        name = f"ncactl/{manifest['experiment']}"
+        experiment = client.get_experiment_by_name(name)
+        experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
+        existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'", max_results=1)
+        if existing:
+            continue
+        data = read_run(folder)
+        run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
+        tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
+        params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
+        metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
+                   for row in data["metrics"].itertuples() if pd.notna(row.value)]
+        for key, value in (manifest.get("summary") or {}).items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
+                metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
+        client.log_batch(run.info.run_id, tags=tags)
+        for start in range(0, len(params), 100):
+            client.log_batch(run.info.run_id, params=params[start:start + 100])
+        for start in range(0, len(metrics), 1000):
+            client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
+        client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
+        added += 1
+    return added

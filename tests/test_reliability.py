@@ -1,0 +1,139 @@
+"""Faults injected for real: SIGKILL mid-protocol, concurrent invocations, corrupt files, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mlflow
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from ncactl.cli import app
+from ncactl.protocol import expand, run_jobs
+from ncactl.specs import deep_merge, load_experiments
+from ncactl.store import Store
+from tests.test_protocol import TINY_FILE
+
+SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 40}}})
+JOBS = 8  # table2: four variants x two seeds
+
+
+@pytest.fixture
+def slow_file(tmp_path: Path) -> Path:
+    path = tmp_path / "experiments.yaml"
+    path.write_text(yaml.safe_dump(SLOWER))
+    return path
+
+
+def _start(*args: str) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "ncactl.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+
+
+def _counts(stderr: str) -> tuple[int, int, int]:
+    match = re.search(r"(\d+) done, (\d+) already done, (\d+) held by another process, (\d+) failed", stderr)
+    assert match, stderr
+    done, skipped, busy, failed = map(int, match.groups())
+    assert failed == 0
+    return done, skipped, busy
+
+
+def _frame_hash(path: Path) -> str:
+    frame = pq.read_table(path).to_pandas()
+    return hashlib.sha256(pd.util.hash_pandas_object(frame, index=False).values.tobytes()).hexdigest()
+
+
+def test_sigkill_mid_protocol_then_resume_runs_only_the_missing_jobs(slow_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    args = ("train", "table2", "--experiments", str(slow_file), "--results", str(results), "--no-mlflow", "--quiet")
+    process = _start(*args)
+    store = Store(results)
+    deadline = time.time() + 240
+    while len(store.run_folders()) < 2 and time.time() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    finished_before = {p: store.manifest(p)["finished"] for p in store.run_folders()}
+    assert 2 <= len(finished_before) < JOBS, "the kill should land mid-protocol"
+    for folder in store.run_folders():  # every folder that exists is whole
+        for name in ("metrics.parquet", "evals.parquet"):
+            pq.read_table(folder / name)
+    resumed = subprocess.run([sys.executable, "-m", "ncactl.cli", *args], capture_output=True, text=True,
+                             env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    done, skipped, _ = _counts(resumed.stderr)
+    assert skipped == len(finished_before) and done == JOBS - len(finished_before)
+    assert len(store.run_folders()) == JOBS
+    for folder, finished in finished_before.items():  # finished runs untouched
+        assert store.manifest(folder)["finished"] == finished
+    assert not list(store.runs.rglob(".tmp-*")) and not list(store.runs.rglob(".trash-*"))
+    for folder in store.run_folders():
+        assert store.manifest(folder)["status"] == "done"
+        for name in ("metrics.parquet", "evals.parquet"):
+            pq.read_table(folder / name)
+
+
+def test_two_concurrent_invocations_run_each_job_once(slow_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    args = ("train", "table2", "--experiments", str(slow_file), "--results", str(results), "--quiet")
+    first, second = _start(*args), _start(*args)
+    outputs = [p.communicate(timeout=600) for p in (first, second)]
+    assert first.returncode == 0 and second.returncode == 0, outputs
+    done = [_counts(err)[0] for _, err in outputs]
+    assert sum(done) == JOBS  # nobody ran a job twice, together they ran all
+    store = Store(results)
+    assert len(store.run_folders()) == JOBS
+    assert all(store.manifest(p)["status"] == "done" for p in store.run_folders())
+    mlflow.set_tracking_uri(f"sqlite:///{results / 'mlflow.db'}")
+    runs = mlflow.search_runs(search_all_experiments=True)
+    assert len(runs) == JOBS and runs["tags.run_id"].nunique() == JOBS
+
+
+def test_same_seed_is_byte_identical_and_seeds_differ(slow_file: Path, tmp_path: Path) -> None:
+    experiments = load_experiments(slow_file)
+    jobs = expand(experiments, ["table3"], scale="full", variants=["implicit"])
+    stores = [Store(tmp_path / name) for name in ("a", "b")]
+    run_jobs(jobs, stores[0])
+    run_jobs(jobs, stores[1], workers=2)
+    for name in ("metrics.parquet", "evals.parquet"):
+        hashes = [[_frame_hash(folder / name) for folder in store.run_folders()] for store in stores]
+        assert hashes[0] == hashes[1]  # same spec + seed, 1 vs 2 workers: identical content
+        assert hashes[0][0] != hashes[0][1]  # seeds 0 and 1 differ
+
+
+def test_corrupt_parquet_is_named_and_the_report_goes_on(slow_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    store = Store(results)
+    run_jobs(expand(load_experiments(slow_file), ["table3"], scale="smoke"), store)
+    broken = store.run_folders()[0] / "evals.parquet"
+    broken.write_bytes(b"not parquet at all")
+    result = CliRunner().invoke(app, ["report", "--experiments", str(slow_file), "--results", str(results),
+                                      "--no-sync-mlflow"])
+    assert result.exit_code == 0, result.output
+    assert "evals.parquet" in result.output and "skipped unreadable file" in result.output
+    assert (results / "report" / "REPORT.md").is_file()
+
+
+def test_evaluate_on_a_corrupt_run_folder_exits_2_and_changes_nothing(slow_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    run_jobs(expand(load_experiments(slow_file), ["table3"], scale="smoke", variants=["implicit"]), store)
+    folder = store.run_folders()[0]
+    (folder / "model.pt").write_bytes(b"garbage")
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in folder.iterdir())
+    result = CliRunner().invoke(app, ["evaluate", str(folder), "--results", str(store.root)])
+    assert result.exit_code == 2 and "corrupt" in result.output
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in folder.iterdir()) == before
+    (folder / "manifest.json").write_text("{ broken")
+    result = CliRunner().invoke(app, ["evaluate", str(folder), "--results", str(store.root)])
+    assert result.exit_code == 2 and "corrupt" in result.output
