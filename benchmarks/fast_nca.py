@@ -1,22 +1,22 @@
-"""Candidate drop-in replacement for ``ncactl.nca.update_delta`` (measured, not used by ncactl).
+"""Candidate fast paths for ncactl's NCA step (measured by the benchmarks, not used by ncactl).
 
-Same signature and the same math as ncactl's, up to float reassociation:
+Both give ncactl's results up to float reassociation:
 
-- the lattice goes to the convolutions in ``torch.channels_last`` (oneDNN's fast layout for
-  these small 3x3 / 1x1 convs; outputs stay channels-last, so the 1x1 layers follow suit);
-- ``run_steps`` first stores the lattice "cells-last" (:func:`cells_last`: logical shape
-  [B, P, C, H, W], memory [B, H, W, P, C]). Then ``x.reshape(B, P*C, H, W)`` inside
-  ``update_delta`` is a channels-last *view* (no copy per step), the convs run channels-last,
-  and the clamp / fire-mask / residual arithmetic keeps that layout (elementwise ops follow
-  their first operand's layout). In ncactl this is one line at the top of ``run_steps``;
-- with ``perception="sobel"`` the fixed identity/Sobel/Laplacian depthwise filters and the first
-  1x1 layer are folded into one full 3x3 conv (a linear map followed by a linear map is one
-  linear map); padding and the circular pad are applied to the lattice first, so the fold is
-  exact for both boundaries.
+- :func:`run_steps_fast` (the proposal for ncactl: one line at the top of ``run_steps``): for
+  batches of 32+ lattices the lattice is stored "cells-last" (:func:`cells_last`: logical shape
+  [B, P, C, H, W], memory [B, H, W, P, C]). ``x.reshape(B, P*C, H, W)`` inside ncactl's
+  ``update_delta`` is then a ``torch.channels_last`` *view* (no copy per step), oneDNN runs the
+  3x3 and 1x1 convs in its NHWC kernels, and the clamp / fire-mask / residual arithmetic keeps
+  the layout (elementwise ops follow their first operand's layout);
+- :func:`update_delta_fast`, a drop-in for ``update_delta`` that also folds, for
+  ``perception="sobel"``, the fixed identity/Sobel/Laplacian depthwise filters and the first 1x1
+  layer into one full 3x3 conv (a linear map followed by a linear map is one linear map; the
+  padding / circular pad is applied to the lattice first, so the fold is exact for both
+  boundaries).
 
-``patched()`` swaps both into ``ncactl.nca`` for the duration of a ``with`` block (ncactl looks
-``run_steps`` and ``update_delta`` up by name at call time), so the benchmarks can measure whole
-rollouts and DDQN steps with them.
+``patched()`` swaps ``run_steps_fast`` (and optionally ``update_delta_fast``) into ``ncactl.nca``
+for the duration of a ``with`` block (ncactl looks both up by name at call time), so the
+benchmarks can measure whole rollouts and DDQN steps with them.
 """
 
 from __future__ import annotations
@@ -41,9 +41,20 @@ def cells_last(x: Tensor) -> Tensor:
     return x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
 
 
+CELLS_LAST_MIN_BATCH = 32
+"""Below this many lattices per parameter set the step is per-op overhead bound and the
+permuted layout measured slower (batch 1: ~0.9x), so small batches keep ncactl's layout."""
+
+
 def run_steps_fast(params: dict[str, Tensor], x: Tensor, *args, **kwargs) -> Tensor:
-    """ncactl's run_steps on a cells-last copy of x (same arguments, same result up to rounding)."""
-    return _NCACTL_RUN_STEPS(params, cells_last(x), *args, **kwargs)
+    """ncactl's run_steps on a cells-last copy of x when the batch is large enough.
+
+    Same arguments, same result up to float rounding. In ncactl this is, at the top of
+    ``run_steps``: ``if x.shape[0] >= 32: x = x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)``.
+    """
+    if x.shape[0] >= CELLS_LAST_MIN_BATCH:
+        x = cells_last(x)
+    return _NCACTL_RUN_STEPS(params, x, *args, **kwargs)
 
 
 def _pointwise_cl(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
@@ -82,10 +93,16 @@ def update_delta_fast(params: dict[str, Tensor], x: Tensor, spec: NCASpec) -> Te
 
 
 @contextlib.contextmanager
-def patched():
-    """Use ``run_steps_fast`` and ``update_delta_fast`` inside ``ncactl.nca``."""
+def patched(fold_sobel: bool = False):
+    """Use ``run_steps_fast`` (and, with ``fold_sobel``, ``update_delta_fast``) inside ``ncactl.nca``.
+
+    Without ``fold_sobel`` ncactl's own update_delta runs on the cells-last lattices: exactly the
+    one-line change proposed for ncactl.
+    """
     originals = nca.run_steps, nca.update_delta
-    nca.run_steps, nca.update_delta = run_steps_fast, update_delta_fast
+    nca.run_steps = run_steps_fast
+    if fold_sobel:
+        nca.update_delta = update_delta_fast
     try:
         yield
     finally:

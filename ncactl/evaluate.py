@@ -85,22 +85,43 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         Episodes with score and length [E, P].
     """
     episodes, members = seeds.shape
-    env = make_batched_env(env_id, episodes * members, max_steps)
+    n = episodes * members
+    env = make_batched_env(env_id, n, max_steps)
     obs = env.reset(seeds.reshape(-1))
-    x = random_lattices(episodes * members, nca.spec, generator).view(episodes, members, *nca.spec_shape())
+    # Finished episodes leave the computation. One parameter set: the episodes are a batch [n, 1];
+    # several: every (episode, member) pair is a population member of batch 1 [1, n] with its
+    # member's parameters, so pairs can leave independently.
+    shared = members == 1
+    flat = params if shared else {k: v[torch.arange(members).repeat(episodes)] for k, v in params.items()}
+    x = random_lattices(n, nca.spec, generator).view(n, 1, *nca.spec_shape())
+    if not shared:
+        x = x.transpose(0, 1)
+    running = np.arange(n)  # flat indices (episode-major) of the pairs still stepping
+    actions = np.zeros(n, dtype=np.int64)
     frames = [] if record_frames else None
+    noise = 0.01 if condition.name == "noisy-update" else 0.0
     for t in range(max_steps):
-        scaled = torch.from_numpy(scale_observation(env_id, obs)).view(episodes, members, -1)
+        scaled = torch.from_numpy(scale_observation(env_id, obs[running]))
+        scaled = scaled.view(-1, 1, scaled.shape[-1]) if shared else scaled.unsqueeze(0)
         if condition.deleted_input is not None:
             scaled[..., condition.deleted_input] = 0.0
-        noise = 0.01 if condition.name == "noisy-update" else 0.0
-        x, q = run_env_step(params, x, scaled, nca, generator, update_noise=noise)
+        x, q = run_env_step(flat, x, scaled, nca, generator, update_noise=noise)
         x = apply_condition(x, condition, t, generator)
-        if frames is not None:
+        if frames is not None and running[0] == 0:
             frames.append(x[0, 0].clone())
-        obs, _, done = env.step(q.argmax(dim=-1).reshape(-1).numpy())
+        actions[running] = q.argmax(dim=-1).reshape(-1).numpy()
+        obs, _, done = env.step(actions)
         if done.all():
             break
+        keep = ~done[running]
+        if not keep.all():
+            running = running[keep]
+            index = torch.from_numpy(np.flatnonzero(keep))
+            if shared:
+                x = x[index]
+            else:
+                x = x[:, index]
+                flat = {k: v[index] for k, v in flat.items()}
     score = env.score.reshape(episodes, members).copy()
     length = env.length.reshape(episodes, members).copy()
     env.close()

@@ -289,6 +289,11 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         the lattices after the steps, [B, P, C, H, W].
     """
     b, p, c, h, w = x.shape
+    if b >= 32:
+        # Store lattices as [B, H, W, P, C] in memory: the [B, P*C, H, W] views the convolutions
+        # see are then channels_last, which oneDNN runs 1.2-1.5x faster (benchmarks/nca_step.py);
+        # below 32 lattices per-op overhead dominates and the layout costs more than it gains.
+        x = x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
     keep, write = clamp_inputs(x, input_vectors(params, values, spec, slots), positions)
 
     def clamp(lattice: Tensor) -> Tensor:

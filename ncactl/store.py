@@ -14,6 +14,7 @@ renamed when complete, so a folder that exists is whole.
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -50,6 +51,7 @@ class StoreError(RuntimeError):
     """The results directory cannot be used (unwritable, corrupt run folder, ...)."""
 
 
+@functools.cache
 def git_commit() -> str:
     """The commit of the code that runs, with ``-dirty`` when the tree has local changes."""
     here = Path(__file__).resolve().parent
@@ -63,6 +65,7 @@ def git_commit() -> str:
     return commit + ("-dirty" if dirty else "")
 
 
+@functools.cache
 def package_versions() -> dict[str, str]:
     names = ["torch", "gymnasium", "numpy", "pandas", "pyarrow", "pydantic", "mlflow"]
     versions = {"python": platform.python_version()}
@@ -185,7 +188,7 @@ class Store:
         manifest = {
             "run_id": run_id(spec, seed), "experiment": spec.experiment, "variant": spec.variant,
             "seed": seed, "git_commit": git_commit(), "code_version": CODE_VERSION,
-            "versions": package_versions(), "command": command if command is not None else sys.argv,
+            "versions": dict(package_versions()), "command": command if command is not None else sys.argv,
             "started": started, "finished": time.time(), "wall_s": time.time() - started,
             "status": status, "reason": reason, "summary": summary or {},
         }

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import ARCHS
+from tests.conftest import ARCHS
 
 from ncactl.envs import ENV_INFO
 from ncactl.nca import (

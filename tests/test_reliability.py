@@ -137,3 +137,20 @@ def test_evaluate_on_a_corrupt_run_folder_exits_2_and_changes_nothing(slow_file:
     (folder / "manifest.json").write_text("{ broken")
     result = CliRunner().invoke(app, ["evaluate", str(folder), "--results", str(store.root)])
     assert result.exit_code == 2 and "corrupt" in result.output
+
+
+def test_ray_backend_gives_the_same_metrics_as_the_local_pool(slow_file: Path, tmp_path: Path) -> None:
+    import ray  # the `ray` extra, installed by `make test`
+
+    jobs = expand(load_experiments(slow_file), ["table3"], scale="smoke")
+    local, remote = Store(tmp_path / "local"), Store(tmp_path / "ray")
+    run_jobs(jobs, local)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        summary = run_jobs(jobs, remote, backend="ray")
+    finally:
+        ray.shutdown()
+    assert summary.count("done") == len(jobs)
+    for name in ("metrics.parquet", "evals.parquet"):
+        assert [_frame_hash(f / name) for f in local.run_folders()] == \
+               [_frame_hash(f / name) for f in remote.run_folders()]
