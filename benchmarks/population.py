@@ -1,10 +1,8 @@
 """Benchmark 2: ES population evaluation in one batched rollout vs individuals one by one.
 
 Subject: ``ncactl.evaluate.run_episodes`` with the whole population stacked (params [P, ...],
-seeds [E, P]). Reference: the same function called once per individual (P = 1, its E episodes).
-Candidate: the batched rollout that drops finished episodes from the NCA batch
-(:func:`run_episodes_compacting`), since ``run_episodes`` keeps stepping every lattice until the
-last episode ends.
+seeds [E, P]; finished episodes leave the batch). Reference: the same function called once per
+individual (P = 1, its E episodes).
 
 Fitness equality: with ``fire_rate = 1.0`` (no mask draws) and the same initial lattices for
 every mode (``random_lattices`` is replaced by the same precomputed draw), every mode must give
@@ -20,7 +18,6 @@ import torch
 
 from benchmarks.harness import LoadMonitor, Result, interleaved
 from ncactl import evaluate, nca
-from ncactl.envs import make_batched_env, scale_observation
 from ncactl.specs import NCASpec
 
 ENV = "CartPole-v1"
@@ -48,44 +45,6 @@ def fixed_lattices(lattices: torch.Tensor):
 
 
 @torch.no_grad()
-def run_episodes_compacting(params, module: nca.NCA, env_id: str, seeds: np.ndarray, max_steps: int,
-                            generator: torch.Generator) -> np.ndarray:
-    """Greedy episodes of P parameter sets, stepping only the episodes still running.
-
-    Every (episode, member) pair becomes one population member of batch 1 (its parameters
-    indexed per pair), so finished pairs can be dropped from the NCA computation.
-
-    Args:
-        params: tensors [P, ...]; seeds: int [E, P].
-    Returns:
-        score [E, P].
-    """
-    episodes, members = seeds.shape
-    n = episodes * members
-    env = make_batched_env(env_id, n, max_steps)
-    obs = env.reset(seeds.reshape(-1))
-    x = evaluate.random_lattices(n, module.spec, generator).view(1, n, *module.spec_shape())
-    rows = np.arange(n)
-    flat = {k: v[torch.arange(members).repeat(episodes)] for k, v in params.items()}
-    actions = np.zeros(n, dtype=np.int64)
-    for _ in range(max_steps):
-        scaled = torch.from_numpy(scale_observation(env_id, obs[rows])).view(1, len(rows), -1)
-        x, q = nca.run_env_step(flat, x, scaled, module, generator)
-        actions[rows] = q[0].argmax(dim=-1).numpy()
-        obs, _, done = env.step(actions)
-        if done.all():
-            break
-        keep = ~done[rows]
-        if not keep.all():
-            rows = rows[keep]
-            index = torch.from_numpy(np.flatnonzero(keep))
-            x = x[:, index]
-            flat = {k: v[index] for k, v in flat.items()}
-    score = env.score.reshape(episodes, members).copy()
-    env.close()
-    return score
-
-
 def first_step_q_diff(module: nca.NCA, params: dict, lattices: torch.Tensor,
                       generator: torch.Generator) -> tuple[float, float]:
     """max |Q(population in one call) - Q(member by member)| of one env step on the same lattices.
@@ -128,16 +87,11 @@ def run(spec: NCASpec, *, members: int = 40, episodes: int = 2, max_steps: int =
             scores.append(result.score[:, 0])
         last["one_by_one"] = np.stack(scores, axis=1)
 
-    def compacting():
-        with fixed_lattices(lattices.reshape(episodes * members, *module.spec_shape())):
-            last["compacting"] = run_episodes_compacting(params, module, ENV, seeds, max_steps,
-                                                         torch.Generator().manual_seed(1))
-
     with LoadMonitor() as load:
-        timings = interleaved({"one_by_one": one_by_one, "batched": batched, "compacting": compacting},
+        timings = interleaved({"one_by_one": one_by_one, "batched": batched},
                               reps=reps, chunk_s=0.0, warmup=0)
     ref_scores = last["one_by_one"]
-    mismatches = {k: int((last[k] != ref_scores).sum()) for k in ("batched", "compacting")}
+    mismatches = {k: int((last[k] != ref_scores).sum()) for k in ("batched",)}
     q_diff, q_rel = first_step_q_diff(module, params, lattices, generator)
     longest = int(ref_scores.max())
     useful = float(ref_scores.sum())  # lattice env-steps that belong to a running episode
@@ -151,8 +105,7 @@ def run(spec: NCASpec, *, members: int = 40, episodes: int = 2, max_steps: int =
             "seconds": {k: v.median for k, v in timings.items()},
             "seconds_per_lattice_env_step": {
                 "one_by_one": timings["one_by_one"].median / sum(ref_scores[:, p].max() * episodes for p in range(members)),
-                "batched": timings["batched"].median / (longest * episodes * members),
-                "compacting": timings["compacting"].median / useful},
+                "batched": timings["batched"].median / useful},
             "wall_seconds": {k: v.wall for k, v in timings.items()}}
     ref = timings["one_by_one"].median
     note = (f"P={members} x E={episodes}, max_steps {max_steps}, fire_rate 1.0; episodes whose score differs from "
@@ -162,8 +115,5 @@ def run(spec: NCASpec, *, members: int = 40, episodes: int = 2, max_steps: int =
         Result("es_population_batched_vs_one_by_one", timings["batched"].median, "s", ref,
                ratio=ref / timings["batched"].median, goal=10.0, note=note,
                extra={"fitness_equal": mismatches["batched"] == 0}),
-        Result("es_population_compacting_vs_one_by_one", timings["compacting"].median, "s", ref,
-               ratio=ref / timings["compacting"].median, goal=10.0, note="candidate: drop finished episodes; " + note,
-               extra={"fitness_equal": mismatches["compacting"] == 0}),
     ]
     return results, info

@@ -25,9 +25,18 @@ from torch import Tensor
 
 from ncactl import criticality, records
 from ncactl.envs import ENV_INFO
-from ncactl.nca import NCA, LatticePool, Params, bound_penalty, flat_index, random_lattices, read_outputs, run_steps
+from ncactl.nca import (
+    NCA,
+    LatticePool,
+    Params,
+    bound_penalty,
+    flat_index,
+    random_lattices,
+    read_outputs,
+    run_steps,
+)
 from ncactl.seeding import torch_generator
-from ncactl.specs import NCASpec, PretrainSpec, RunSpec
+from ncactl.specs import PretrainSpec, RunSpec
 
 POST_PROCESS_PARAMS = ("squeeze_w", "squeeze_b", "expand_w", "expand_b", "readout_w", "readout_b")
 

@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from ncactl.layout import io_layout
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from ncactl.layout import io_layout
 
 ENV_SHAPES = {"CartPole-v1": (4, 2), "LunarLander-v3": (8, 4)}
 """(observations, actions) per environment, for validating the lattice layout."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tests.conftest import ARCHS
 
 from ncactl.envs import ENV_INFO
 from ncactl.nca import (
@@ -22,6 +21,7 @@ from ncactl.nca import (
     update_delta,
 )
 from ncactl.specs import NCASpec
+from tests.conftest import ARCHS
 
 ENVS = {"CartPole-v1": (4, 2), "LunarLander-v3": (8, 4)}
 

@@ -17,21 +17,13 @@ from typer.testing import CliRunner
 
 from ncactl.cli import app
 from ncactl.protocol import expand, run_jobs
-from ncactl.specs import load_experiments
+from ncactl.specs import deep_merge, load_experiments
 from ncactl.store import Store, mirror_to_mlflow, read_run, runs_dataset
+from tests.conftest import TINY
 
 TINY_FILE = {
-    "defaults": {
-        "seeds": 2,
-        "env": {"id": "CartPole-v1", "max_steps": 40},
-        "nca": {"height": 6, "width": 6, "channels": 6, "perception_width": 8, "hidden_width": 8,
-                "pre_process_width": 4, "steps": 4},
-        "pretrain": {"steps": 4, "batch": 4, "pool_size": 8, "fresh_per_batch": 1, "corr_steps": 8,
-                     "corr_warmup": 2, "input_period": 4, "xi_every": 2},
-        "ddqn": {"steps": 6, "batch": 4, "lattices": 2, "lattice_pool": 16, "early_memory": 10,
-                 "memory": 50, "validate_every": 3, "validate_episodes": 2, "eps_steps": 4},
-        "es": {"generations": 2, "mu": 4, "episodes": 1},
-    },
+    "defaults": deep_merge(TINY, {"seeds": 2, "env": {"max_steps": 40}, "pretrain": {"steps": 4},
+                                  "es": {"generations": 2, "mu": 4, "episodes": 1}}),
     "variants": {"standard": {"pretrain": {"method": "standard"}},
                  "implicit": {"pretrain": {"method": "implicit"}},
                  "explicit": {"pretrain": {"method": "explicit"}},
