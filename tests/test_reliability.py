@@ -154,3 +154,29 @@ def test_ray_backend_gives_the_same_metrics_as_the_local_pool(slow_file: Path, t
     for name in ("metrics.parquet", "evals.parquet"):
         assert [_frame_hash(f / name) for f in local.run_folders()] == \
                [_frame_hash(f / name) for f in remote.run_folders()]
+
+
+def test_a_nan_lattice_is_replaced_and_counted_in_the_metrics(monkeypatch, make_spec) -> None:
+    import torch
+
+    from ncactl import ddqn
+    from ncactl.pretrain import build_nca
+
+    spec = make_spec()
+    real, calls = ddqn.run_env_step, {"n": 0}
+
+    def poisoned(params, x, obs, nca, generator, update_noise=0.0):
+        x, q = real(params, x, obs, nca, generator, update_noise)
+        calls["n"] += 1
+        if x.shape[0] == 1 and calls["n"] in (5, 9):  # two acting lattices go bad mid-run
+            x = x.clone()
+            x[0, 0, 0, 0, 0] = float("nan") if calls["n"] == 5 else float("inf")
+        return x, q
+
+    monkeypatch.setattr(ddqn, "run_env_step", poisoned)
+    records: dict[str, float] = {}
+    state = {k: v.detach() for k, v in build_nca(spec, 0).params.items()}
+    result = ddqn.train_ddqn(spec, 0, state, log=lambda step, values: records.update(values))
+    assert result.nonfinite_replaced == 2
+    assert records["train/nonfinite_lattices"] == 2.0
+    assert all(torch.isfinite(v).all() for v in result.state.values())
