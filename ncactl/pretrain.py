@@ -177,4 +177,14 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
         progress(step, p.steps)
     final_loss = sum(task_losses[-50:]) / len(task_losses[-50:]) if task_losses else float("nan")
     state = {name: param.detach().clone() for name, param in nca.params.items()}
-    return PretrainResult(state, xi, final_loss, xi > p.xi_success, pool.nonfinite_replaced)
+    return PretrainResult(state, xi, final_loss, succeeded(xi, spec), pool.nonfinite_replaced)
+
+
+def succeeded(xi: float, spec: RunSpec) -> bool:
+    """A pre-training succeeded when its final xi exceeds ``xi_success`` but stays within the lattice.
+
+    An xi beyond the lattice size comes from a flat C(r): the lattice moves as a whole or holds a
+    frozen large-scale pattern (the ordered phase, trap 2 of reference/criticality.md), which
+    minimises ``1/xi`` without being critical. Such runs are stored as failed pre-trainings.
+    """
+    return spec.pretrain.xi_success < xi <= max(spec.nca.height, spec.nca.width)

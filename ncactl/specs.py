@@ -80,7 +80,7 @@ class PretrainSpec(Spec):
     fit_max: float = Field(3.0, ge=1.0, description="largest r of the exponential fit (L/4..L/2 on small lattices)")
     xi_floor: float = Field(0.01, gt=0.0, lt=1.0, description="C(r) below this is noise and left out of the fit")
     xi_every: int = Field(25, ge=1, description="log xi every this many steps (xi needs its own rollout)")
-    xi_success: float = Field(1.5, gt=0.0, description="explicit runs succeed when the final xi exceeds this")
+    xi_success: float = Field(1.5, gt=0.0, description="a pre-training succeeds when its final xi exceeds this (and stays within the lattice size)")
 
     @model_validator(mode="after")
     def _fresh_fits(self) -> "PretrainSpec":

@@ -152,3 +152,13 @@ def test_diverging_pretraining_raises(make_spec, method):
     spec = make_spec({"pretrain": {"method": method, "lr": 1e30, "steps": 4}})
     with pytest.raises(records.TrainingDiverged):
         pretrain(spec, 0)
+
+
+def test_success_needs_a_finite_xi_within_the_lattice(tiny_spec) -> None:
+    from ncactl.pretrain import succeeded
+
+    threshold, size = tiny_spec.pretrain.xi_success, max(tiny_spec.nca.height, tiny_spec.nca.width)
+    assert succeeded(threshold + 0.5, tiny_spec)
+    assert not succeeded(threshold * 0.9, tiny_spec)  # short-ranged
+    assert not succeeded(1000.0, tiny_spec)  # flat C(r): ordered, not critical
+    assert succeeded(float(size), tiny_spec) and not succeeded(size + 0.1, tiny_spec)
