@@ -40,9 +40,9 @@ class EnvSpec(Spec):
 
 
 class NCASpec(Spec):
-    height: int = Field(8, ge=3, description="lattice rows H")
-    width: int = Field(8, ge=3, description="lattice columns W")
-    channels: int = Field(12, ge=3, description="channels C; the last one is the output channel")
+    height: int = Field(8, ge=3, le=1024, description="lattice rows H")
+    width: int = Field(8, ge=3, le=1024, description="lattice columns W")
+    channels: int = Field(12, ge=3, le=1024, description="channels C; the last one is the output channel")
     perception: Literal["learned", "sobel"] = Field(
         "learned", description="3x3 perception: learned conv (Variengien) or fixed identity+Sobel+Laplacian")
     perception_width: int = Field(32, ge=1, description="output width of the learned 3x3 perception")
@@ -146,7 +146,7 @@ class RunSpec(Spec):
     variant: str = Field("", description="variant name")
     stage: Literal["pretrain", "train"] = Field("train", description="what a job of this experiment does")
     control: Literal["ddqn", "es"] = Field("ddqn", description="control training algorithm")
-    seeds: int = Field(10, ge=1, description="seeds of the protocol (paper: 10)")
+    seeds: int = Field(10, ge=1, le=10000, description="seeds of the protocol (paper: 10)")
     env: EnvSpec = EnvSpec()
     nca: NCASpec = NCASpec()
     pretrain: PretrainSpec = PretrainSpec()
