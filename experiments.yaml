@@ -106,6 +106,8 @@ experiments:
 
 scales:
   full: {}                       # the paper's protocol counts with the sizes above
+  full-lattices4:                # full, with 4 lattice configurations per transition (readout noise, feasibility.md)
+    ddqn: {lattices: 4}
   smoke:                         # a first look in minutes: tiny budgets, 2 seeds
     seeds: 2
     env: {max_steps: 100}
