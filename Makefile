@@ -4,7 +4,8 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 NCACTL := $(VENV)/bin/ncactl
 SCALE  ?= full
-RESULTS ?= results
+# a smoke run writes results-smoke/ so it never replaces full-scale run folders
+RESULTS ?= $(if $(filter smoke,$(SCALE)),results-smoke,results)
 WORKERS ?= 2
 STAMP  := $(VENV)/.installed
 
