@@ -8,6 +8,7 @@ SCALE  ?= full
 RESULTS ?= $(if $(filter smoke,$(SCALE)),results-smoke,results)
 WORKERS ?= 2
 STAMP  := $(VENV)/.installed
+SMOKE_ISING := --size 16 --equilibration 200 --record 200 --replicas 4 --temperatures 1.9,2.1,2.27,2.5,3.0
 
 .PHONY: install test lint reproduce report bench ising smoke clean
 
@@ -33,7 +34,7 @@ lint: $(STAMP)
 # Every experiment and ablation at SCALE, the Ising figure, then the report. Resumable: finished
 # jobs are skipped, so rerunning after an interruption loses only the jobs in flight.
 reproduce: $(STAMP)
-	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),--size 16 --equilibration 200 --record 200 --replicas 4 --temperatures 1.9,2.1,2.27,2.5,3.0)
+	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))
 	for e in pretraining table1 table2 table3 table4 table5 lunarlander; do \
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
