@@ -222,7 +222,7 @@ def ising(size: Annotated[list[int], typer.Option("--size", help="lattice size L
           temperatures: Annotated[str, typer.Option("--temperatures", help="comma-separated temperatures")] =
           "1.8,1.9,2.0,2.1,2.15,2.2,2.25,2.3,2.35,2.4,2.5,2.6,2.8,3.0",
           equilibration: Annotated[int, typer.Option("--equilibration", min=0, help="sweeps before recording")] = 1000,
-          record: Annotated[int, typer.Option("--record", min=10, help="recorded sweeps")] = 1000,
+          record: Annotated[int, typer.Option("--record", min=10, help="recorded sweeps (L = 32 needs ~3000: its autocorrelation time is ~34 sweeps)")] = 3000,
           replicas: Annotated[int, typer.Option("--replicas", min=1, help="replicas per temperature")] = 8,
           seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
           results: ResultsOpt = Path("results")) -> None:
