@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import time
 import traceback
 from collections.abc import Callable
@@ -164,7 +163,7 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         store.commit_run(spec, job.seed, recorder, status="done", started=started,
                          model=_tensor_bytes(model), summary=summary)
         return Outcome(job.name, "done", wall_s=time.time() - started)
-    except (records.TrainingDiverged, RuntimeError, ValueError, FloatingPointError) as error:
+    except Exception as error:  # a job's failure is stored, never allowed to stop the protocol
         reason = f"{type(error).__name__}: {error}"
         detail = traceback.format_exc(limit=3)
         store.commit_run(spec, job.seed, recorder, status="failed", reason=reason, started=started,
@@ -238,9 +237,3 @@ def _run_ray(jobs, root, force, address, workers, summary, on_outcome) -> Protoc
         ray.shutdown()
     return summary
 
-
-def outcomes_frame(summary: ProtocolSummary) -> pd.DataFrame:
-    return pd.DataFrame([o.__dict__ for o in summary.outcomes])
-
-
-os.environ.setdefault("OMP_NUM_THREADS", "1")
