@@ -189,6 +189,7 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
 
 @app.command()
 def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default <results>/report)")] = None,
+           scale: Annotated[str, typer.Option("--scale", help="the scale whose seeds count as expected")] = "full",
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            sync_mlflow: Annotated[bool, typer.Option("--sync-mlflow/--no-sync-mlflow", help="bring the MLflow mirror level")] = True,
            mlflow_uri: MlflowOpt = None) -> None:
@@ -196,7 +197,7 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
     from ncactl.report_command import build_report
 
     try:
-        path, problems = build_report(Store(results), load_experiments(experiments), out)
+        path, problems = build_report(Store(results), load_experiments(experiments), out, scale)
     except (SpecError, StoreError) as error:
         fail(str(error))
     for problem in problems:

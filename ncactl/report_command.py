@@ -16,17 +16,18 @@ from ncactl.specs import Experiments
 from ncactl.store import Store, collect, summaries
 
 
-def _experiment_table(experiments: Experiments, scale_seeds: int | None) -> dict[str, dict]:
+def _experiment_table(experiments: Experiments, scale: str) -> dict[str, dict]:
     table = {}
     for name in experiments.names:
         entry = experiments.entry(name)
-        specs = {}
+        specs, seeds = {}, 0
         for variant in entry.variants:
-            spec = experiments.resolve(name, variant)
+            spec = experiments.resolve(name, variant, scale)
+            seeds = max(seeds, spec.seeds)
             specs[variant] = {"arch": spec.arch, "pretrain": spec.pretrain.method,
                               "control": spec.control if spec.stage == "train" else "none", "env": spec.env.id}
         table[name] = {"table": entry.table, "title": entry.title, "variants": list(entry.variants),
-                       "specs": specs, **({"seeds": scale_seeds} if scale_seeds else {})}
+                       "specs": specs, "seeds": seeds}
     return table
 
 
@@ -52,8 +53,12 @@ def _lattices(store: Store, frame: pd.DataFrame) -> pd.DataFrame | None:
     return pd.concat(rows, ignore_index=True) if rows else None
 
 
-def build_report(store: Store, experiments: Experiments, out: Path | None = None) -> tuple[Path, list[str]]:
-    """Write the report; return (REPORT.md path, unreadable files skipped)."""
+def build_report(store: Store, experiments: Experiments, out: Path | None = None,
+                 scale: str = "full") -> tuple[Path, list[str]]:
+    """Write the report; return (REPORT.md path, unreadable files skipped).
+
+    ``scale`` says how many seeds every experiment expects (missing runs are listed).
+    """
     out = out or store.root / "report"
     frame, problems = summaries(store)
     evals, bad_evals = collect(store, "evals")
@@ -72,10 +77,10 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
         path = out / "figures" / name
         if path.is_file():
             extra.append((path, caption))
-    seeds = int(frame["seed"].nunique()) if not frame.empty else None
-    notes = (f"Rendered by `ncactl report` from {len(frame)} stored runs under `{store.runs}`. "
+    notes = (f"Rendered by `ncactl report` from {len(frame)} stored runs under `{store.runs}`, "
+             f"against the seeds of scale `{scale}`. "
              f"Our numbers beside the thesis's; thresholds and definitions as in METHOD.md section 7.")
     path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
-                        experiments=_experiment_table(experiments, seeds), lattices=_lattices(store, frame),
+                        experiments=_experiment_table(experiments, scale), lattices=_lattices(store, frame),
                         extra_figures=extra, notes=notes, validation_stage="validation")
     return path, problems
