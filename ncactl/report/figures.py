@@ -209,9 +209,10 @@ def pretrain_curves(
         ax.plot(steps, mean, color=_colour(i), lw=2.0, label=f"{group} (mean of {_runs(len(values))})")
     values = m["value"].to_numpy(dtype=float)
     if logy is None:
-        logy = bool(values.min() > 0 and values.max() / values.min() > 100)
+        logy = bool(values.max() > 100 * max(np.abs(values[values != 0]).min(initial=np.inf), 1e-12))
     if logy:
-        ax.set_yscale("log")
+        # symlog: xi is 0 where no fit point exists and 1000 at the fit's cap (a flat C(r))
+        ax.set_yscale("symlog", linthresh=float(max(np.abs(values[values != 0]).min(initial=1.0), 1e-3)))
     ax.set_xlabel("pre-training step")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
