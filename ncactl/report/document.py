@@ -165,8 +165,9 @@ def _experiment_section(
         table = pretrain_table(summaries, name, variants)
         slug = _slug(name)
         caption = (f"{title}. Final pre-training task loss (mean of the last 50 steps; 1/xi for explicit), "
-                   "final correlation length xi (fixed measurement protocol), and the share of runs whose "
-                   "final xi exceeds the spec's success threshold.")
+                   "final correlation length xi (fixed measurement protocol; 0: no correlation above the fit's floor, "
+                   "1000: the fit's cap, a flat C(r)), and the share of runs whose final xi lies above the "
+                   "spec's threshold and within the lattice size (a successful pre-training).")
         write_table(table, tables_dir, f"table_{slug}", caption=caption)
         return lines + [f"**{label}.** {caption}", "", to_markdown(table),
                         f"Files: [md](tables/table_{slug}.md), [csv](tables/table_{slug}.csv), "
