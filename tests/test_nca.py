@@ -403,3 +403,25 @@ def test_gradients_reach_every_parameter_after_a_few_steps(make_spec, arch, perc
     # the first backward stops at the zero-initialised last layer
     last = {"readout_w", "readout_b"} if arch["post_process"] else {"update_w", "update_b"}
     assert first == last
+
+
+def test_channels_last_layout_for_big_batches_equals_the_small_batch_path(make_spec) -> None:
+    """Batches of >= 32 lattices run channels_last; split into < 32 they do not: same values and grads."""
+    from ncactl.nca import NCA, random_lattices, run_env_step
+
+    spec = make_spec({"nca": {"fire_rate": 1.0}})
+    g = torch.Generator().manual_seed(0)
+    nca = NCA(spec.nca, 4, 2, g)
+    for p in nca.params.values():
+        p.data.normal_(0, 0.3, generator=g)
+    x = random_lattices(40, spec.nca, g).unsqueeze(1)
+    obs = torch.rand(40, 1, 4, generator=g) * 2 - 1
+    _, q_big = run_env_step(nca.stacked(), x, obs, nca, torch.Generator().manual_seed(1))
+    grads_big = torch.autograd.grad(q_big.square().sum(), list(nca.params.values()))
+    parts = [run_env_step(nca.stacked(), x[i:i + 20], obs[i:i + 20], nca, torch.Generator().manual_seed(1))[1]
+             for i in (0, 20)]
+    q_small = torch.cat(parts)
+    grads_small = torch.autograd.grad(q_small.square().sum(), list(nca.params.values()))
+    torch.testing.assert_close(q_big, q_small, rtol=1e-5, atol=1e-5)
+    for big, small in zip(grads_big, grads_small, strict=True):
+        torch.testing.assert_close(big, small, rtol=1e-4, atol=1e-5)
