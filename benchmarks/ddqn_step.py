@@ -8,7 +8,8 @@ Python loop over the N lattice configurations, each a batch of B; the target is 
 the lattices of the per-lattice targets (eq. 8 is linear in that mean) and the loss is the
 same sum over lattices of the mean squared TD error, so both compute the same gradients.
 
-Candidates: the folded step with ``benchmarks.fast_nca`` patched in (cells-last lattices); the
+Candidates: the folded step with ``benchmarks.fast_nca`` patched in (its cells-last proposal is
+now ncactl's own ``run_steps``, so this row is a control and should read ~1x); the
 folded step with the Double-DQN target computed by two P = 1 passes (policy, then target)
 instead of one population-of-two pass (:func:`td_targets_separate`; it draws the fire masks of
 the two networks in two calls instead of one, so with fire_rate < 1 its random stream differs
