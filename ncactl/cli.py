@@ -82,7 +82,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
             bar.update(overall, advance=1, description=f"{len(jobs)} jobs ({label})")
             if outcome.status == "failed":
                 console.print(f"[red]failed[/] {outcome.job}: {outcome.reason}")
-            elif quiet is False and outcome.status == "done":
+            elif not quiet and outcome.status == "done":
                 console.print(f"[green]done[/] {outcome.job} in {outcome.wall_s:.1f} s")
 
         def on_progress(done: int, total: int) -> None:

@@ -29,6 +29,8 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.utils import seeding
 from gymnasium.wrappers import TimeLimit
 
+from ncactl.specs import ENV_SHAPES
+
 CARTPOLE = "CartPole-v1"
 LUNARLANDER = "LunarLander-v3"
 DEFAULT_MAX_STEPS = 2000
@@ -75,8 +77,8 @@ class EnvInfo:
 # maps the same ranges to about [-4.8, 4.8] x [-0.5, 0.5] x [-0.84, 0.84] x [-0.45, 0.45].)
 ENV_INFO: dict[str, EnvInfo] = {
     CARTPOLE: EnvInfo(
-        obs_dim=4,
-        n_actions=2,
+        obs_dim=ENV_SHAPES[CARTPOLE][0],
+        n_actions=ENV_SHAPES[CARTPOLE][1],
         max_steps=DEFAULT_MAX_STEPS,
         obs_scale=_frozen([2.4, 2.0, 0.2095, 3.0]),
         success_low=150.0,
@@ -84,8 +86,8 @@ ENV_INFO: dict[str, EnvInfo] = {
         score="steps",
     ),
     LUNARLANDER: EnvInfo(
-        obs_dim=8,
-        n_actions=4,
+        obs_dim=ENV_SHAPES[LUNARLANDER][0],
+        n_actions=ENV_SHAPES[LUNARLANDER][1],
         max_steps=DEFAULT_MAX_STEPS,
         obs_scale=_frozen([1.0, 1.5, 1.5, 1.5, 1.5, 2.5, 1.0, 1.0]),
         success_low=100.0,

@@ -68,7 +68,7 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
 
         write_gif(spec, nca, gif, int(seeds[0]), max_steps, torch_generator(seed, "eval"), parsed)
     mine = rows[(rows["condition"] == condition) & (rows["weights"] == weights)]
+    high = env_info(spec.env.id).success_high
     return pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
                           "min": mine["score"].min(), "max": mine["score"].max(),
-                          f"> {env_info(spec.env.id).success_high:g}":
-                              int((mine["score"] > env_info(spec.env.id).success_high).sum())}])
+                          f"> {high:g}": int((mine["score"] > high).sum())}])

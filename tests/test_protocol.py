@@ -49,10 +49,13 @@ def tiny_file(tmp_path: Path) -> Path:
     return path
 
 
-def _ncactl(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "ncactl.cli", *args], capture_output=True, text=True, env=env,
-                          timeout=300)
+NCACTL = [sys.executable, "-m", "ncactl.cli"]
+CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def run_ncactl(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run ``ncactl`` as a real subprocess (one torch thread) and wait for it."""
+    return subprocess.run([*NCACTL, *args], capture_output=True, text=True, env=CHILD_ENV, timeout=timeout)
 
 
 def test_protocol_end_to_end_rerun_is_a_no_op_and_force_reruns(tiny_file: Path, tmp_path: Path) -> None:
@@ -127,8 +130,8 @@ def test_mlflow_unavailable_warns_and_catches_up_later(tiny_file: Path, tmp_path
 
 def test_diverging_job_fails_alone_and_the_cli_exits_1(tiny_file: Path, tmp_path: Path) -> None:
     results = tmp_path / "results"
-    proc = _ncactl("train", "faulty", "--experiments", str(tiny_file), "--results", str(results),
-                   "--scale", "smoke", "--no-mlflow", "--quiet")
+    proc = run_ncactl("train", "faulty", "--experiments", str(tiny_file), "--results", str(results),
+                      "--scale", "smoke", "--no-mlflow", "--quiet")
     assert proc.returncode == 1, proc.stderr
     assert "failed" in proc.stderr and "diverging" in proc.stderr
     store = Store(results)

@@ -7,7 +7,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from ncactl.cli import app
 from ncactl.protocol import expand, run_jobs
 from ncactl.specs import deep_merge, load_experiments
 from ncactl.store import Store
-from tests.test_protocol import TINY_FILE
+from tests.test_protocol import CHILD_ENV, NCACTL, TINY_FILE, run_ncactl
 
 SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 40}}})
 JOBS = 8  # table2: four variants x two seeds
@@ -36,9 +35,9 @@ def slow_file(tmp_path: Path) -> Path:
 
 
 def _start(*args: str) -> subprocess.Popen:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "ncactl.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    """Start ``ncactl`` in its own session (so it can be killed as a group) without waiting."""
+    return subprocess.Popen([*NCACTL, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=CHILD_ENV, start_new_session=True)
 
 
 def _counts(stderr: str) -> tuple[int, int, int]:
@@ -69,8 +68,7 @@ def test_sigkill_mid_protocol_then_resume_runs_only_the_missing_jobs(slow_file: 
     for folder in store.run_folders():  # every folder that exists is whole
         for name in ("metrics.parquet", "evals.parquet"):
             pq.read_table(folder / name)
-    resumed = subprocess.run([sys.executable, "-m", "ncactl.cli", *args], capture_output=True, text=True,
-                             env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=600)
+    resumed = run_ncactl(*args, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
     done, skipped, _ = _counts(resumed.stderr)
     assert skipped == len(finished_before) and done == JOBS - len(finished_before)
