@@ -65,8 +65,8 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
         specs = load_experiments(experiments)
         jobs = protocol.expand(specs, experiment_names, scale=scale, seeds=seeds, seed=seed, variants=variants)
         if stage == "pretrain":
-            jobs = [protocol.Job(j.spec.model_copy(update={"stage": "pretrain"}), j.seed) for j in jobs]
-        store = Store(results)
+            jobs = [protocol.Job(j.spec.model_copy(update={"stage": "pretrain"}), j.seed, j.scale) for j in jobs]
+        store = Store(results, scale)
         store.ensure_writable()
     except (SpecError, StoreError) as error:
         fail(str(error))
@@ -197,7 +197,7 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
     from ncactl.report_command import build_report
 
     try:
-        path, problems = build_report(Store(results), load_experiments(experiments), out, scale)
+        path, problems = build_report(Store(results, scale), load_experiments(experiments), out, scale)
     except (SpecError, StoreError) as error:
         fail(str(error))
     for problem in problems:

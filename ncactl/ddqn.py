@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from ncactl import records
@@ -92,6 +93,28 @@ def td_targets(policy: NCA, target: NCA, after_s: Tensor, next_obs: Tensor, rewa
         return reward + (1.0 - done) * gamma * q_next
 
 
+def td_error_loss(q_taken: Tensor, q_star: Tensor, kind: str) -> Tensor:
+    """The policy loss: per-lattice loss against Q* [B], mean over transitions, summed over lattices.
+
+    Args:
+        q_taken: [B, N] Q_policy(s, a, L_i); q_star: [B].
+    """
+    error = q_taken - q_star.unsqueeze(1)
+    per_entry = error.square() if kind == "mse" else F.smooth_l1_loss(error, torch.zeros_like(error), reduction="none")
+    return per_entry.mean(dim=0).sum()
+
+
+def condition_gradients(parameters, spec) -> None:
+    """Global norm clip, or Variengien's per-tensor normalisation ``g / (|g| + 1e-8)``."""
+    parameters = [p for p in parameters if p.grad is not None]
+    if spec.grad_norm == "clip":
+        torch.nn.utils.clip_grad_norm_(parameters, spec.grad_clip)
+        return
+    with torch.no_grad():
+        for p in parameters:
+            p.grad.div_(p.grad.norm() + 1e-8)
+
+
 def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                log: records.Log = records.no_log,
                progress: records.Progress = records.no_progress) -> ControlResult:
@@ -138,13 +161,13 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         q_taken = q[:, 0].gather(1, action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
         q_star = td_targets(policy, target, after_s.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
                             reward, done, d.gamma, n, fire)
-        td_loss = (q_taken - q_star.unsqueeze(1)).square().mean(dim=0).sum()
+        td_loss = td_error_loss(q_taken, q_star, d.td_loss)
         loss = td_loss + bound_penalty(after_s, spec.nca)
         if not torch.isfinite(loss):
             raise records.TrainingDiverged(f"DDQN loss became {float(loss)} at step {step}")
         optimiser.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), d.grad_clip)
+        condition_gradients(policy.parameters(), d)
         optimiser.step()
         polyak(target, policy, d.tau)
         lattices.put_back(index, after_s[:, 0])

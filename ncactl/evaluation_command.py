@@ -21,11 +21,12 @@ def find_run(store: Store, run: str) -> Path:
     folder = Path(run)
     if folder.is_dir():
         return folder
-    for candidate in store.run_folders():
-        manifest = store.manifest(candidate)
-        if manifest and manifest.get("run_id") == run:
-            return candidate
-    raise StoreError(f"no run folder or run id {run!r} (looked in {store.runs})")
+    for scaled in store.scales():
+        for candidate in scaled.run_folders():
+            manifest = scaled.manifest(candidate)
+            if manifest and manifest.get("run_id") == run:
+                return candidate
+    raise StoreError(f"no run folder or run id {run!r} (looked in every scale under {store.root})")
 
 
 def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]:

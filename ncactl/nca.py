@@ -110,11 +110,17 @@ def flat_index(cells: Tensor, width: int) -> Tensor:
 # ----------------------------------------------------------------------------- parameters
 
 def init_params(spec: NCASpec, n_slots: int, generator: torch.Generator) -> Params:
-    """Fresh parameters of one NCA: weights U(+-1/sqrt(fan_in)); biases and the last layers zero."""
+    """Fresh parameters of one NCA: weights U(+-1/sqrt(fan_in)); biases and the update's last layer zero.
+
+    The zero last layer of the update makes a fresh NCA the identity (Mordvintsev). The readout
+    of the post-process is random like every other weight: explicit pre-training does not train
+    the post-process, and a zero readout would hand the ES a controller whose actions never
+    depend on the lattice (every Q equal, argmax constant).
+    """
     shapes = _layer_shapes(spec, n_slots, *core_widths(spec, n_slots))
     params = {}
     for name, shape in shapes.items():
-        if name.startswith(("update_", "readout_")) or "_b" in name:
+        if name.startswith("update_") or "_b" in name:
             params[name] = torch.zeros(shape)  # zero biases (Keras's default) keep no gate dead at init
             continue
         weight = shapes[name.replace("_b", "_w")]

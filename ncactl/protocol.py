@@ -24,17 +24,19 @@ import torch
 
 from ncactl import records
 from ncactl.specs import Experiments, RunSpec
-from ncactl.store import RunRecorder, Store, pretrain_key
+from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key
 
 
 @dataclass(frozen=True)
 class Job:
     spec: RunSpec
     seed: int
+    scale: str = FULL_SCALE
 
     @property
     def name(self) -> str:
-        return f"{self.spec.experiment}/{self.spec.variant}/seed={self.seed}"
+        at = "" if self.scale == FULL_SCALE else f"@{self.scale}"
+        return f"{self.spec.experiment}{at}/{self.spec.variant}/seed={self.seed}"
 
 
 @dataclass
@@ -66,7 +68,7 @@ def expand(experiments: Experiments, names: list[str], *, scale: str, seeds: int
         for variant in variants or entry.variants:
             spec = experiments.resolve(name, variant, scale)
             chosen = [seed] if seed is not None else range(seeds if seeds is not None else spec.seeds)
-            jobs.extend(Job(spec, k) for k in chosen)
+            jobs.extend(Job(spec, k, scale) for k in chosen)
     return jobs
 
 
@@ -175,7 +177,7 @@ def run_locked(job: Job, store_root: str, force: bool,
                progress: records.Progress = records.no_progress) -> Outcome:
     """Run a job unless it is done or another process holds it (the unit every executor calls)."""
     torch.set_num_threads(1)
-    store = Store(store_root)
+    store = Store(store_root, job.scale)
     lock = store.job_lock(job.spec, job.seed)
     try:
         lock.acquire(timeout=0)

@@ -59,7 +59,7 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
 
     ``scale`` says how many seeds every experiment expects (missing runs are listed).
     """
-    out = out or store.root / "report"
+    out = out or store.runs.parent / "report"  # <root>/report at scale full
     frame, problems = summaries(store)
     evals, bad_evals = collect(store, "evals")
     metrics, bad_metrics = collect(store, "metrics")

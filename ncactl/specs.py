@@ -100,6 +100,9 @@ class DDQNSpec(Spec):
     lr: float = Field(1e-3, gt=0.0, description="AdamW learning rate (paper: 1e-3, no annealing)")
     weight_decay: float = Field(0.01, ge=0.0, description="AdamW weight decay (torch default)")
     grad_clip: float = Field(10.0, gt=0.0, description="gradient norm clip; keeps early TD errors bounded")
+    grad_norm: Literal["clip", "per_tensor"] = Field(
+        "clip", description="clip: global norm clip at grad_clip; per_tensor: Variengien's g / (|g| + 1e-8) per tensor")
+    td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
     lattice_pool: int = Field(512, ge=1, description="lattice pool size")

@@ -2,8 +2,9 @@
 
 The only module that touches ``results/`` (DESIGN.md, result store). Layout::
 
-    <root>/runs/experiment=<e>/variant=<v>/seed=<k>/
+    <root>/runs/experiment=<e>/variant=<v>/seed=<k>/          scale "full" (the paper's counts)
         spec.json  manifest.json  metrics.parquet  evals.parquet  model.pt  [extra parquet]
+    <root>/scales/<scale>/runs/experiment=<e>/...             any other named scale
     <root>/cache/pretrain/<hash>/   weights.pt  metrics.parquet  info.json
     <root>/locks/                   one lock file per job (filelock)
     <root>/mlflow.db                the MLflow mirror (rebuilt from the Parquet store)
@@ -128,14 +129,24 @@ class RunRecorder:
         return pd.DataFrame(self.evals, columns=EVALS_SCHEMA.names)
 
 
-class Store:
-    """A results directory."""
+FULL_SCALE = "full"
 
-    def __init__(self, root: str | Path):
+
+class Store:
+    """A results directory, seen at one scale: each scale has its own run tree, so a run at one
+    scale never replaces a run at another; the pre-training cache (content-hashed) is shared."""
+
+    def __init__(self, root: str | Path, scale: str = FULL_SCALE):
         self.root = Path(root)
-        self.runs = self.root / "runs"
+        self.scale = scale
+        self.runs = self.root / "runs" if scale == FULL_SCALE else self.root / "scales" / scale / "runs"
         self.cache = self.root / "cache" / "pretrain"
         self.locks = self.root / "locks"
+
+    def scales(self) -> list["Store"]:
+        """This results directory at every scale that holds runs (full first)."""
+        others = sorted(p.name for p in (self.root / "scales").glob("*") if (p / "runs").is_dir())
+        return [Store(self.root, name) for name in [FULL_SCALE, *others]]
 
     def ensure_writable(self) -> None:
         """Create the store's folders; StoreError when the directory cannot be written."""
@@ -168,7 +179,7 @@ class Store:
 
     def job_lock(self, spec: RunSpec, seed: int) -> filelock.FileLock:
         """A lock that keeps two processes from running the same job."""
-        return filelock.FileLock(self.locks / f"{spec.experiment}.{spec.variant}.{seed}.lock")
+        return filelock.FileLock(self.locks / f"{self.scale}.{spec.experiment}.{spec.variant}.{seed}.lock")
 
     def commit_run(self, spec: RunSpec, seed: int, recorder: RunRecorder, *, status: str,
                    reason: str = "", started: float, model: bytes | None = None,
@@ -187,7 +198,7 @@ class Store:
             (tmp / "model.pt").write_bytes(model)
         manifest = {
             "run_id": run_id(spec, seed), "experiment": spec.experiment, "variant": spec.variant,
-            "seed": seed, "git_commit": git_commit(), "code_version": CODE_VERSION,
+            "seed": seed, "scale": self.scale, "git_commit": git_commit(), "code_version": CODE_VERSION,
             "versions": dict(package_versions()), "command": command if command is not None else sys.argv,
             "started": started, "finished": time.time(), "wall_s": time.time() - started,
             "status": status, "reason": reason, "summary": summary or {},
@@ -353,11 +364,13 @@ def _mirror(store: Store, uri: str) -> int:
 
     client = MlflowClient(tracking_uri=uri)
     added = 0
-    for folder in store.run_folders():
-        manifest = store.manifest(folder)
+    folders = [(scaled, folder) for scaled in store.scales() for folder in scaled.run_folders()]
+    for scaled, folder in folders:
+        manifest = scaled.manifest(folder)
         if not manifest:
             continue
-        name = f"ncactl/{manifest['experiment']}"
+        suffix = "" if scaled.scale == FULL_SCALE else f"@{scaled.scale}"
+        name = f"ncactl/{manifest['experiment']}{suffix}"
         experiment = client.get_experiment_by_name(name)
         experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
         existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'", max_results=1)

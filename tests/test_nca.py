@@ -77,8 +77,11 @@ def test_fresh_nca_is_identity_on_non_input_cells(make_spec, arch):
     keep = non_input_mask(nca)
     assert torch.equal(out[:, :, :-1][..., keep], x[:, :, :-1][..., keep])
     if arch["post_process"]:
-        # The post-process writes the output channel; its zero-initialised readout gives 0 (Q = 0).
-        assert torch.equal(out[:, :, -1], torch.zeros_like(out[:, :, -1]))
+        # The post-process writes the output channel from the (unchanged) information channels.
+        from ncactl.nca import post_process
+        expected = post_process(nca.stacked(), out)[:, :, 0]
+        assert torch.allclose(out[:, :, -1], expected, atol=1e-6)
+        assert out[:, :, -1].abs().max() > 0  # the readout is random, not zero
     else:
         assert torch.equal(out[:, :, -1][..., keep], x[:, :, -1][..., keep])
 
@@ -400,8 +403,9 @@ def test_gradients_reach_every_parameter_after_a_few_steps(make_spec, arch, perc
         reached |= got
         optimiser.step()
     assert reached == set(nca.params), set(nca.params) - reached
-    # the first backward stops at the zero-initialised last layer
-    last = {"readout_w", "readout_b"} if arch["post_process"] else {"update_w", "update_b"}
+    # the first backward stops at the zero-initialised last layer of the update
+    post = {"squeeze_w", "squeeze_b", "expand_w", "expand_b", "readout_w", "readout_b"}
+    last = post | {"update_w", "update_b"} if arch["post_process"] else {"update_w", "update_b"}
     assert first == last
 
 

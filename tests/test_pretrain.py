@@ -51,7 +51,8 @@ def test_loss_is_task_plus_bound_penalty(make_spec, method):
 
 @pytest.mark.parametrize("post", [True, False], ids=["post", "no-post"])
 def test_fresh_mean_target_loss_by_hand(make_spec, post):
-    """A fresh NCA outputs 0 (post-process) or the untouched lattice value: MSE against the mean."""
+    """A fresh NCA outputs its readout of the untouched information (post-process) or the untouched
+    lattice value: MSE against the mean."""
     spec = make_spec({"nca": {"post_process": post}})
     nca = build_nca(spec, 0)
     x = random_lattices(4, spec.nca, torch.Generator().manual_seed(1)).unsqueeze(1)
@@ -60,7 +61,11 @@ def test_fresh_mean_target_loss_by_hand(make_spec, post):
     twin = torch.Generator().set_state(inputs.get_state())
     values = torch.rand(4, 1, 4, generator=twin) * 2 - 1
     target = values.mean(dim=-1)  # [4, 1]
-    before = read_outputs(x, nca.output_cells) if not post else torch.zeros(4, 1, 2)
+    if post:
+        from ncactl.nca import post_process
+        before = read_outputs(torch.cat([x[:, :, :-1], post_process(nca.stacked(), x)], dim=2), nca.output_cells)
+    else:
+        before = read_outputs(x, nca.output_cells)
     expected = (before - target.unsqueeze(-1)).square().mean()
     loss, _ = mean_target_loss(nca.stacked(), nca, x, spec.pretrain, positions, inputs,
                                torch.Generator().manual_seed(3))

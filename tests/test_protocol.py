@@ -196,3 +196,19 @@ def test_help_lists_every_command() -> None:
     result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120"})
     for command in ("pretrain", "train", "evaluate", "ablate", "report", "criticality"):
         assert command in result.output
+
+
+def test_each_scale_has_its_own_run_tree_and_shares_the_pretrain_cache(tiny_file: Path, tmp_path: Path) -> None:
+    experiments, root = load_experiments(tiny_file), tmp_path / "results"
+    full, smoke = Store(root), Store(root, "smoke")
+    run_jobs(expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"]), full)
+    cached = sorted(p.name for p in full.cache.iterdir())
+    at_smoke = run_jobs(expand(experiments, ["table3"], scale="smoke", seed=0, variants=["implicit"]), smoke)
+    assert at_smoke.count("done") == 1  # not "skipped", not "busy": a different job
+    assert full.run_folders() != smoke.run_folders()
+    assert len(full.run_folders()) == len(smoke.run_folders()) == 1
+    assert smoke.manifest(smoke.run_folders()[0])["scale"] == "smoke"
+    assert full.manifest(full.run_folders()[0])["scale"] == "full"
+    assert sorted(p.name for p in full.cache.iterdir()) == cached  # same pre-training, computed once
+    assert [s.scale for s in full.scales()] == ["full", "smoke"]
+    assert mirror_to_mlflow(full, f"sqlite:///{tmp_path / 'm.db'}") == 2
