@@ -8,8 +8,10 @@ One loop, read top to bottom. Per optimisation step:
 2. learn: sample B transitions (a fixed share from the early memory), pair each with N lattice
    configurations from the pool, all folded into one batch of B*N lattices, and regress
    ``Q_policy(s, a, L_i)`` on the target of eq. 8,
-   ``r + (1 - done) * gamma * mean_i Q_target(s', argmax_a' Q_policy(s', a', L_i'), L_i')``,
-   where ``L_i'`` is the lattice after processing ``s`` (the lattice is the controller's memory).
+   ``r + (1 - done) * gamma * mean_i Q_target(s', argmax_a' Q_policy(s', a', L_i), L_i)``, with
+   the same configurations ``L_i`` that evaluated ``s`` (METHOD.md; option ``next_lattice:
+   after`` starts s' from the lattice after processing s instead, the Bellman backup of a
+   recurrent controller whose memory is the lattice).
    The loss is the MSE summed over the N lattices, plus the bound penalty; AdamW; Polyak
    averaging (tau) of the target network after every step;
 3. validate every V steps: greedy, fresh resets, fresh lattices, up to max_steps.
@@ -72,14 +74,14 @@ def polyak(target: NCA, policy: NCA, tau: float) -> None:
             param.lerp_(policy.params[name], tau)
 
 
-def td_targets(policy: NCA, target: NCA, after_s: Tensor, next_obs: Tensor, reward: Tensor, done: Tensor,
+def td_targets(policy: NCA, target: NCA, lattices: Tensor, next_obs: Tensor, reward: Tensor, done: Tensor,
                gamma: float, n_lattices: int, generator: torch.Generator) -> Tensor:
     """Eq. 8 averaged over the lattice configurations, with ``(1 - done)``.
 
     Policy and target networks step the same lattices as a population of two (one call).
 
     Args:
-        after_s: [B*N, 1, C, H, W] lattices after processing s (detached); next_obs: [B*N, 1, D];
+        lattices: [B*N, 1, C, H, W] (detached) that evaluate s'; next_obs: [B*N, 1, D];
         reward, done: [B]. Rows are ordered transition-major: row b*N + i is transition b, lattice i.
     Returns:
         Q* [B].
@@ -87,7 +89,7 @@ def td_targets(policy: NCA, target: NCA, after_s: Tensor, next_obs: Tensor, rewa
     with torch.no_grad():
         both = stack_params([{k: v.detach() for k, v in policy.params.items()},
                              {k: v.detach() for k, v in target.params.items()}])
-        _, q = run_env_step(both, after_s.expand(-1, 2, -1, -1, -1), next_obs.expand(-1, 2, -1), policy, generator)
+        _, q = run_env_step(both, lattices.expand(-1, 2, -1, -1, -1), next_obs.expand(-1, 2, -1), policy, generator)
         greedy = q[:, 0].argmax(dim=-1, keepdim=True)  # [B*N, 1]
         q_next = q[:, 1].gather(1, greedy).view(-1, n_lattices).mean(dim=1)  # [B]
         return reward + (1.0 - done) * gamma * q_next
@@ -159,7 +161,8 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         x = x.unsqueeze(1)
         after_s, q = run_env_step(policy.stacked(), x, obs.repeat_interleave(n, 0).unsqueeze(1), policy, fire)
         q_taken = q[:, 0].gather(1, action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
-        q_star = td_targets(policy, target, after_s.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
+        start = x if d.next_lattice == "same" else after_s
+        q_star = td_targets(policy, target, start.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
                             reward, done, d.gamma, n, fire)
         td_loss = td_error_loss(q_taken, q_star, d.td_loss)
         loss = td_loss + bound_penalty(after_s, spec.nca)

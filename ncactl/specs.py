@@ -102,6 +102,9 @@ class DDQNSpec(Spec):
     grad_clip: float = Field(10.0, gt=0.0, description="gradient norm clip; keeps early TD errors bounded")
     grad_norm: Literal["clip", "per_tensor"] = Field(
         "clip", description="clip: global norm clip at grad_clip; per_tensor: Variengien's g / (|g| + 1e-8) per tensor")
+    next_lattice: Literal["same", "after"] = Field(
+        "same", description="lattices that evaluate s' in eq. 8: same (METHOD.md, the paper's listing: the L_i "
+                            "that evaluated s) or after (the L_i after processing s: the recurrent Bellman backup)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")

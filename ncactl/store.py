@@ -38,7 +38,7 @@ import pyarrow.parquet as pq
 
 from ncactl.specs import RunSpec, flatten, spec_hash
 
-CODE_VERSION = "0.1.0"
+CODE_VERSION = "0.2.0"
 """Bumped whenever a change alters results; part of every run id (not the git commit, so
 unrelated commits do not invalidate finished runs; the commit is recorded in the manifest)."""
 

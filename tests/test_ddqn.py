@@ -237,3 +237,31 @@ def test_nan_in_the_initial_state_raises_training_diverged(make_spec, arch):
     state[name][0] = float("nan")
     with pytest.raises(records.TrainingDiverged):
         train_ddqn(spec, 0, state)
+
+
+@pytest.mark.parametrize("next_lattice", ["same", "after"])
+def test_next_state_is_evaluated_on_the_chosen_lattices(make_spec, monkeypatch, next_lattice):
+    """``same`` (METHOD.md): s' starts from the L_i that evaluated s; ``after``: from the lattices after s."""
+    spec = make_spec({"ddqn": {"steps": 2, "next_lattice": next_lattice}})
+    learn_calls, target_calls = [], []
+    real_step, real_targets = ddqn.run_env_step, ddqn.td_targets
+    rows = spec.ddqn.batch * spec.ddqn.lattices
+
+    def step(params, x, obs, nca, generator, update_noise=0.0):
+        out = real_step(params, x, obs, nca, generator, update_noise)
+        if x.shape[0] == rows and x.shape[1] == 1 and torch.is_grad_enabled():
+            learn_calls.append((x.detach().clone(), out[0].detach().clone()))
+        return out
+
+    def targets(policy, target, lattices, *args):
+        target_calls.append(lattices.clone())
+        return real_targets(policy, target, lattices, *args)
+
+    monkeypatch.setattr(ddqn, "run_env_step", step)
+    monkeypatch.setattr(ddqn, "td_targets", targets)
+    train_ddqn(spec, 0, fresh_state(spec))
+    assert len(learn_calls) == len(target_calls) == 2
+    for (before, after), used in zip(learn_calls, target_calls, strict=True):
+        expected = before if next_lattice == "same" else after
+        assert torch.equal(used, expected)
+        assert not torch.equal(before, after)  # the two choices differ, so the test can tell
