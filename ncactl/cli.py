@@ -41,6 +41,7 @@ RayOpt = Annotated[str | None, typer.Option("--ray-address", help="join this Ray
 ForceOpt = Annotated[bool, typer.Option("--force", help="rerun jobs that are already done")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
 MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
+VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
 
 
@@ -114,7 +115,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
              experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
              workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
              force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-             no_mlflow: NoMirrorOpt = False) -> None:
+             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
     """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
 
     Weights are cached by a content hash, so `ncactl train` reuses them. Example:
@@ -122,7 +123,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, stage="pretrain")
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, stage="pretrain", variants=variant)
 
 
 @app.command()
@@ -131,15 +132,15 @@ def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. 
           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
           workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
           force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-          no_mlflow: NoMirrorOpt = False) -> None:
+          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
     """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
 
-    Finished jobs are skipped (same run id); `--force` reruns them. Example:
-    `ncactl train table3 --seeds 10 --workers 2`.
+    Finished jobs are skipped (same run id); `--force` reruns them. Examples:
+    `ncactl train table3 --seeds 10 --workers 2`, `ncactl train table5 --variant es --seed 0`.
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, variants=variant)
 
 
 @app.command()

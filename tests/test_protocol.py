@@ -212,3 +212,13 @@ def test_each_scale_has_its_own_run_tree_and_shares_the_pretrain_cache(tiny_file
     assert sorted(p.name for p in full.cache.iterdir()) == cached  # same pre-training, computed once
     assert [s.scale for s in full.scales()] == ["full", "smoke"]
     assert mirror_to_mlflow(full, f"sqlite:///{tmp_path / 'm.db'}") == 2
+
+
+def test_variant_option_runs_only_that_variant_and_rejects_unknown_ones(tiny_file: Path, tmp_path: Path) -> None:
+    runner, results = CliRunner(), tmp_path / "r"
+    args = ["--experiments", str(tiny_file), "--results", str(results), "--seed", "0", "--no-mlflow", "--quiet"]
+    result = runner.invoke(app, ["train", "table3", "--variant", "implicit", *args])
+    assert result.exit_code == 0, result.output
+    assert [p.parent.name for p in Store(results).run_folders()] == ["variant=implicit"]
+    result = runner.invoke(app, ["train", "table3", "--variant", "bogus", *args])
+    assert result.exit_code == 2 and "bogus" in result.output
