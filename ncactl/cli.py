@@ -75,7 +75,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
                   console=console, disable=quiet or not console.is_terminal) as bar:
         overall = bar.add_task(f"{len(jobs)} jobs", total=len(jobs))
         current = bar.add_task("current job", total=1, visible=workers == 1 and backend == "local")
-        counts = {"done": 0, "failed": 0, "skipped": 0, "busy": 0}
+        counts = {"done": 0, "reused": 0, "failed": 0, "skipped": 0, "busy": 0}
 
         def on_outcome(outcome) -> None:
             counts[outcome.status] += 1
@@ -101,7 +101,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
         for warning in caught:
             if "MLflow mirror" in str(warning.message):
                 console.print(f"[yellow]warning:[/] {warning.message}")
-    console.print(f"{summary.count('done')} done, {summary.count('skipped')} already done, "
+    console.print(f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
                   f"{summary.count('busy')} held by another process, {summary.count('failed')} failed")
     for outcome in summary.failed:
         console.print(f"  [red]failed[/] {outcome.job}: {outcome.reason}")
@@ -135,7 +135,9 @@ def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. 
           no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
     """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
 
-    Finished jobs are skipped (same run id); `--force` reruns them. Examples:
+    Finished jobs are skipped (same run id); `--force` reruns them. A job whose training is
+    already stored under another experiment (Table I "new" is Table III "standard") is reused:
+    its run folder is copied, not trained again. Examples:
     `ncactl train table3 --seeds 10 --workers 2`, `ncactl train table5 --variant es --seed 0`.
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,

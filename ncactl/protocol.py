@@ -24,7 +24,7 @@ import torch
 
 from ncactl import records
 from ncactl.specs import Experiments, RunSpec
-from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key
+from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, training_key
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,8 @@ class Job:
 @dataclass
 class Outcome:
     job: str
-    status: str  # "done", "failed", "skipped" (already done), "busy" (another process holds it)
+    status: str  # "done", "failed", "skipped" (already done), "busy" (another process holds it),
+    #              "reused" (the same training was done under another experiment / variant: copied)
     reason: str = ""
     wall_s: float = 0.0
 
@@ -174,8 +175,12 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
 
 
 def run_locked(job: Job, store_root: str, force: bool,
-               progress: records.Progress = records.no_progress) -> Outcome:
-    """Run a job unless it is done or another process holds it (the unit every executor calls)."""
+               progress: records.Progress = records.no_progress, reuse: bool | None = None) -> Outcome:
+    """Run a job unless it is done or another process holds it (the unit every executor calls).
+
+    With ``reuse`` (default: unless forced) a job whose training is stored under another
+    experiment / variant copies that run folder instead of training again.
+    """
     torch.set_num_threads(1)
     store = Store(store_root, job.scale)
     lock = store.job_lock(job.spec, job.seed)
@@ -186,6 +191,11 @@ def run_locked(job: Job, store_root: str, force: bool,
     try:
         if not force and store.is_done(job.spec, job.seed):
             return Outcome(job.name, "skipped")
+        reuse = not force if reuse is None else reuse
+        source = store.find_training(job.spec, job.seed) if reuse else None
+        if source is not None:
+            store.reuse_run(job.spec, job.seed, source, time.time())
+            return Outcome(job.name, "reused")
         return execute(job, store, progress)
     finally:
         lock.release()
@@ -197,26 +207,45 @@ def run_jobs(jobs: list[Job], store: Store, *, workers: int = 1, backend: str = 
              ray_address: str | None = None, force: bool = False,
              on_outcome: Callable[[Outcome], None] = lambda outcome: None,
              progress: records.Progress = records.no_progress) -> ProtocolSummary:
-    """Run jobs, skipping finished ones; failures are stored and the rest go on."""
+    """Run jobs, skipping finished ones; failures are stored and the rest go on.
+
+    A job whose training (``store.training_key``) another job of this call or an earlier run
+    already does is not trained again: the first runs, and the others copy its folder after.
+    """
     store.ensure_writable()
     store.clean_partial()
     summary = ProtocolSummary()
     root = str(store.root)
+    first, later = split_duplicates(jobs)
     if backend == "ray":
-        return _run_ray(jobs, root, force, ray_address, workers, summary, on_outcome)
-    if workers <= 1:
-        for job in jobs:
-            outcome = run_locked(job, root, force, progress)
-            summary.outcomes.append(outcome)
-            on_outcome(outcome)
-        return summary
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run_locked, job, root, force) for job in jobs]
-        for future in as_completed(futures):
-            outcome = future.result()
-            summary.outcomes.append(outcome)
-            on_outcome(outcome)
+        _run_ray(first, root, force, ray_address, workers, summary, on_outcome)
+    elif workers <= 1:
+        for job in first:
+            _record(summary, on_outcome, run_locked(job, root, force, progress))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(run_locked, job, root, force) for job in first]
+            for future in as_completed(futures):
+                _record(summary, on_outcome, future.result())
+    for job in later:  # copies of what ``first`` just trained (with --force: retrained), in this process
+        _record(summary, on_outcome, run_locked(job, root, force, reuse=True))
     return summary
+
+
+def split_duplicates(jobs: list[Job]) -> tuple[list[Job], list[Job]]:
+    """(the first job of every training, the jobs that repeat a training of an earlier one)."""
+    seen: set[tuple[str, str]] = set()
+    first, later = [], []
+    for job in jobs:
+        key = (job.scale, training_key(job.spec, job.seed))
+        (later if key in seen else first).append(job)
+        seen.add(key)
+    return first, later
+
+
+def _record(summary: ProtocolSummary, on_outcome: Callable[[Outcome], None], outcome: Outcome) -> None:
+    summary.outcomes.append(outcome)
+    on_outcome(outcome)
 
 
 def _run_ray(jobs, root, force, address, workers, summary, on_outcome) -> ProtocolSummary:
@@ -232,9 +261,7 @@ def _run_ray(jobs, root, force, address, workers, summary, on_outcome) -> Protoc
     pending = [task.remote(job, root, force) for job in jobs]
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
-        outcome = ray.get(ready[0])
-        summary.outcomes.append(outcome)
-        on_outcome(outcome)
+        _record(summary, on_outcome, ray.get(ready[0]))
     if started_here:
         ray.shutdown()
     return summary

@@ -83,6 +83,14 @@ def run_id(spec: RunSpec, seed: int) -> str:
     return spec_hash({"spec": spec.model_dump(mode="json"), "seed": seed, "code": CODE_VERSION})
 
 
+def training_key(spec: RunSpec, seed: int) -> str:
+    """Content hash of what determines a run's numbers: the spec without its experiment / variant
+    names and protocol seed count, the seed and the code version. Table I "new", Table II "new"
+    and Table III "standard" are one training (the seed streams never see the names)."""
+    payload = spec.model_dump(mode="json", exclude={"experiment", "variant", "seeds"})
+    return spec_hash({"spec": payload, "seed": seed, "code": CODE_VERSION})
+
+
 def pretrain_key(spec: RunSpec, seed: int) -> str:
     """Content hash of everything that determines pre-trained weights."""
     return spec_hash({"env": spec.env.id, "nca": spec.nca.model_dump(mode="json"),
@@ -198,12 +206,43 @@ class Store:
             (tmp / "model.pt").write_bytes(model)
         manifest = {
             "run_id": run_id(spec, seed), "experiment": spec.experiment, "variant": spec.variant,
-            "seed": seed, "scale": self.scale, "git_commit": git_commit(), "code_version": CODE_VERSION,
+            "seed": seed, "scale": self.scale, "training_key": training_key(spec, seed), "git_commit": git_commit(), "code_version": CODE_VERSION,
             "versions": dict(package_versions()), "command": command if command is not None else sys.argv,
             "started": started, "finished": time.time(), "wall_s": time.time() - started,
             "status": status, "reason": reason, "summary": summary or {},
         }
         write_json(manifest, tmp / "manifest.json")
+        self._replace(final, tmp, seed)
+        return final
+
+    def find_training(self, spec: RunSpec, seed: int) -> Path | None:
+        """A finished (done) run folder of this scale with the same training, or None."""
+        key = training_key(spec, seed)
+        for folder in self.run_folders():
+            manifest = self.manifest(folder)
+            if manifest and manifest.get("training_key") == key and manifest.get("status") == "done" \
+                    and not manifest.get("reused_from"):
+                return folder
+        return None
+
+    def reuse_run(self, spec: RunSpec, seed: int, source: Path, started: float) -> Path:
+        """Commit this job's run folder as a copy of ``source`` (the same training, stored under
+        another experiment / variant): its data files, its own spec, a manifest naming the source."""
+        final = self.run_dir(spec.experiment, spec.variant, seed)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.parent / f".tmp-seed={seed}-{uuid.uuid4().hex[:8]}"
+        shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("spec.json", "manifest.json", ".*"))
+        write_json(spec.model_dump(mode="json"), tmp / "spec.json")
+        manifest = dict(self.manifest(source) or {})
+        manifest.update(run_id=run_id(spec, seed), experiment=spec.experiment, variant=spec.variant,
+                        reused_from=str(source.relative_to(self.runs)), started=started, finished=time.time(),
+                        command=sys.argv, reused_by_commit=git_commit())
+        write_json(manifest, tmp / "manifest.json")
+        self._replace(final, tmp, seed)
+        return final
+
+    def _replace(self, final: Path, tmp: Path, seed: int) -> None:
+        """Move a complete temporary folder into place, replacing an older folder atomically."""
         if final.exists():
             trash = final.parent / f".trash-seed={seed}-{uuid.uuid4().hex[:8]}"
             os.replace(final, trash)
@@ -211,7 +250,6 @@ class Store:
             shutil.rmtree(trash, ignore_errors=True)
         else:
             os.replace(tmp, final)
-        return final
 
     def run_folders(self) -> list[Path]:
         """Every committed run folder (those with a manifest), sorted."""

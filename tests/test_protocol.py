@@ -104,7 +104,7 @@ def test_shared_pretraining_is_computed_once(tiny_file: Path, tmp_path: Path) ->
 
 
 def test_mlflow_mirror_has_one_run_per_job_with_metrics(tiny_file: Path, tmp_path: Path) -> None:
-    store = Store(tmp_path / "results")
+    store = Store(tmp_path / "results", "smoke")
     run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), store)
     uri = f"sqlite:///{tmp_path / 'results' / 'mlflow.db'}"
     assert mirror_to_mlflow(store, uri) == 2
@@ -118,7 +118,7 @@ def test_mlflow_mirror_has_one_run_per_job_with_metrics(tiny_file: Path, tmp_pat
 
 
 def test_mlflow_unavailable_warns_and_catches_up_later(tiny_file: Path, tmp_path: Path) -> None:
-    store = Store(tmp_path / "results")
+    store = Store(tmp_path / "results", "smoke")
     run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), store)
     blocker = tmp_path / "not-a-directory"
     blocker.write_text("")
@@ -134,7 +134,7 @@ def test_diverging_job_fails_alone_and_the_cli_exits_1(tiny_file: Path, tmp_path
                       "--scale", "smoke", "--no-mlflow", "--quiet")
     assert proc.returncode == 1, proc.stderr
     assert "failed" in proc.stderr and "diverging" in proc.stderr
-    store = Store(results)
+    store = Store(results, "smoke")
     statuses = {store.manifest(p)["variant"]: store.manifest(p) for p in store.run_folders()}
     assert statuses["standard"]["status"] == "done"
     assert statuses["diverging"]["status"] == "failed"
@@ -172,7 +172,7 @@ def test_unknown_experiment_missing_run_and_unwritable_results_exit_2(tiny_file:
 
 
 def test_evaluate_conditions_store_rows_and_gif(tiny_file: Path, tmp_path: Path) -> None:
-    store = Store(tmp_path / "results")
+    store = Store(tmp_path / "results", "smoke")
     run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", variants=["implicit"]), store)
     folder = store.run_folders()[0]
     runner = CliRunner()
@@ -222,3 +222,38 @@ def test_variant_option_runs_only_that_variant_and_rejects_unknown_ones(tiny_fil
     assert [p.parent.name for p in Store(results).run_folders()] == ["variant=implicit"]
     result = runner.invoke(app, ["train", "table3", "--variant", "bogus", *args])
     assert result.exit_code == 2 and "bogus" in result.output
+
+
+def test_a_training_shared_by_two_experiments_runs_once_and_is_copied(tiny_file: Path, tmp_path: Path) -> None:
+    """table2/new is table3/implicit in the tiny file (implicit pre-training, DDQN, new architecture)."""
+    from ncactl.protocol import execute, split_duplicates
+    from ncactl.store import training_key
+
+    experiments = load_experiments(tiny_file)
+    shared = expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"]) + \
+        expand(experiments, ["table2"], scale="full", seed=0, variants=["new"])
+    assert training_key(shared[0].spec, 0) == training_key(shared[1].spec, 0)
+    assert split_duplicates(shared) == ([shared[0]], [shared[1]])
+    # the premise: trained separately (no reuse), the two give the same numbers
+    alone = [Store(tmp_path / name) for name in ("a", "b")]
+    for store, job in zip(alone, shared, strict=True):
+        store.ensure_writable()
+        assert execute(job, store).status == "done"
+    separate = [read_run(s.run_folders()[0]) for s in alone]
+    pd.testing.assert_frame_equal(separate[0]["evals"], separate[1]["evals"])
+    pd.testing.assert_frame_equal(separate[0]["metrics"], separate[1]["metrics"])
+
+    store = Store(tmp_path / "results")
+    outcomes = run_jobs(shared + expand(experiments, ["table3"], scale="full", seed=0, variants=["standard"]), store)
+    assert sorted(o.status for o in outcomes.outcomes) == ["done", "done", "reused"]
+    copy = store.run_dir("table2", "new", 0)
+    manifest = store.manifest(copy)
+    assert manifest["reused_from"] == "experiment=table3/variant=implicit/seed=0"
+    assert manifest["experiment"] == "table2" and json.loads((copy / "spec.json").read_text())["experiment"] == "table2"
+    pd.testing.assert_frame_equal(read_run(copy)["evals"], separate[0]["evals"])
+    assert run_jobs(shared, store).count("skipped") == 2  # a rerun does nothing
+    forced = run_jobs(shared, store, force=True)
+    assert sorted(o.status for o in forced.outcomes) == ["done", "reused"]
+    assert store.manifest(copy)["finished"] > manifest["finished"]  # recopied from the fresh training
+    again = run_jobs(expand(experiments, ["table2"], scale="full", seed=0, variants=["new"]), store, force=True)
+    assert again.count("done") == 1  # forced on its own, it trains

@@ -41,7 +41,8 @@ def _start(*args: str) -> subprocess.Popen:
 
 
 def _counts(stderr: str) -> tuple[int, int, int]:
-    match = re.search(r"(\d+) done, (\d+) already done, (\d+) held by another process, (\d+) failed", stderr)
+    match = re.search(r"(\d+) done, \d+ reused, (\d+) already done, (\d+) held by another process, "
+                      r"(\d+) failed", stderr)
     assert match, stderr
     done, skipped, busy, failed = map(int, match.groups())
     assert failed == 0
@@ -112,19 +113,19 @@ def test_same_seed_is_byte_identical_and_seeds_differ(slow_file: Path, tmp_path:
 
 def test_corrupt_parquet_is_named_and_the_report_goes_on(slow_file: Path, tmp_path: Path) -> None:
     results = tmp_path / "results"
-    store = Store(results)
+    store = Store(results, "smoke")
     run_jobs(expand(load_experiments(slow_file), ["table3"], scale="smoke"), store)
     broken = store.run_folders()[0] / "evals.parquet"
     broken.write_bytes(b"not parquet at all")
     result = CliRunner().invoke(app, ["report", "--experiments", str(slow_file), "--results", str(results),
-                                      "--no-sync-mlflow"])
+                                      "--scale", "smoke", "--no-sync-mlflow"])
     assert result.exit_code == 0, result.output
     assert "evals.parquet" in result.output and "skipped unreadable file" in result.output
-    assert (results / "report" / "REPORT.md").is_file()
+    assert (results / "scales" / "smoke" / "report" / "REPORT.md").is_file()
 
 
 def test_evaluate_on_a_corrupt_run_folder_exits_2_and_changes_nothing(slow_file: Path, tmp_path: Path) -> None:
-    store = Store(tmp_path / "results")
+    store = Store(tmp_path / "results", "smoke")
     run_jobs(expand(load_experiments(slow_file), ["table3"], scale="smoke", variants=["implicit"]), store)
     folder = store.run_folders()[0]
     (folder / "model.pt").write_bytes(b"garbage")
