@@ -221,8 +221,12 @@ def _fit(
     floor: float,
     max_xi: float,
     detach_weights: bool,
+    anchored: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Batched weighted log-linear fit; see ``inverse_correlation_length`` for the rules.
+
+    ``anchored`` fits ``log C(r) = -r / xi`` (the line through ``C(0) = 1``, no amplitude)
+    instead of ``log A - r / xi``.
 
     Args:
         r: float tensor [R]; c: float tensor [..., R].
@@ -250,6 +254,11 @@ def _fit(
     kappa_one = -y_bar / torch.where(single, r_bar, torch.ones_like(r_bar))
 
     kappa_none = torch.full_like(sw, math.log(1.0 / floor) / max(fit_min, 1.0))
+    if anchored:
+        srr = (w * r.square()).sum(dim=-1)
+        some = n_points >= 1
+        kappa = torch.where(some, -(w * r * y).sum(dim=-1) / torch.where(some, srr, torch.ones_like(srr)), kappa_none)
+        return kappa.clamp_min(1.0 / max_xi), some
     kappa = torch.where(several, kappa_ls, torch.where(single, kappa_one, kappa_none))
     return kappa.clamp_min(1.0 / max_xi), several | single
 
@@ -270,8 +279,14 @@ def fit_inverse_correlation_length(
     floor: float = 0.01,
     max_xi: float = _DEFAULT_MAX_XI,
     detach_weights: bool = True,
+    anchored: bool = False,
 ) -> torch.Tensor:
     """``1 / xi`` of given profiles, by the fit of ``inverse_correlation_length``.
+
+    ``anchored=True`` fits ``log C(r) = -r / xi`` through ``C(0) = 1`` (no free amplitude):
+    a profile that rises after r = 1 (e.g. [1, 0.08, 0.21, 0.18]) then scores a short xi,
+    where the free fit clamps it to ``max_xi`` with zero gradient, a minimum of ``1/xi`` that
+    an NCA trained on it finds (measured: explicit pre-training, 8x8, reaches it in 50 steps).
 
     Args:
         r: float tensor [R] of distances.
@@ -286,7 +301,7 @@ def fit_inverse_correlation_length(
     _check_fit_args(floor, max_xi)
     fit_max = float(r.max()) / 2.0 if fit_max is None else float(fit_max)
     kappa, _ = _fit(r, c, fit_min=float(fit_min), fit_max=fit_max, floor=floor, max_xi=max_xi,
-                    detach_weights=detach_weights)
+                    detach_weights=detach_weights, anchored=anchored)
     return kappa
 
 

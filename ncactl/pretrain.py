@@ -110,9 +110,15 @@ def explicit_loss(frames: Tensor, spec: PretrainSpec) -> Tensor:
     ``kappa_none + 1 - C(1)``, which is larger than any fitted ``1/xi`` and pushes neighbouring
     cells to co-vary until the fit has points. This bootstrap is our addition (the thesis does not
     say how it left the flat start); it never acts once correlations exist.
+
+    The fit is ``explicit_fit``: anchored at ``C(0) = 1`` by default. The free-amplitude fit is
+    gamed: the NCA learns a C(r) that dips at r = 1 and rises after it (measured [1, 0.08, 0.21,
+    0.18, 0.19]), which the free fit clamps to xi = 1000 with zero gradient. The logged xi
+    (``measure_xi``) keeps the reference estimator, so the methods stay comparable.
     """
     r, c = criticality.correlation_profile(frames, remove_spatial_mean=spec.remove_spatial_mean)
-    kappa = criticality.fit_inverse_correlation_length(r, c, fit_max=spec.fit_max, floor=spec.xi_floor)
+    kappa = criticality.fit_inverse_correlation_length(r, c, fit_max=spec.fit_max, floor=spec.xi_floor,
+                                                       anchored=spec.explicit_fit == "anchored")
     if c[1].detach() > spec.xi_floor:
         return kappa
     return kappa.detach() + 1.0 - c[1]

@@ -78,6 +78,9 @@ class PretrainSpec(Spec):
     input_period: int = Field(8, ge=1, description="explicit: inputs are redrawn every this many NCA steps")
     remove_spatial_mean: bool = Field(True, description="remove the per-frame spatial mean before C(r)")
     fit_max: float = Field(3.0, ge=1.0, description="largest r of the exponential fit (L/4..L/2 on small lattices)")
+    explicit_fit: Literal["anchored", "free"] = Field(
+        "anchored", description="explicit loss: fit C(r) = exp(-r/xi) through C(0) = 1 (METHOD.md's form; default) "
+                                "or with a free amplitude (the reference estimator, which a rising C(r) games)")
     xi_floor: float = Field(0.01, gt=0.0, lt=1.0, description="C(r) below this is noise and left out of the fit")
     xi_every: int = Field(25, ge=1, description="log xi every this many steps (xi needs its own rollout)")
     xi_success: float = Field(1.5, gt=0.0, description="a pre-training succeeds when its final xi exceeds this (and stays within the lattice size)")
