@@ -26,6 +26,7 @@ defaults:
     pool_size: 256
     fresh_per_batch: 4
     lr: 1.0e-3
+    explicit_fit: anchored       # ours: C(r) = exp(-r/xi) through C(0) = 1; a free amplitude let the NCA game the fit (xi 1000)
   ddqn:
     steps: 3500                  # paper: 3500 optimisation steps (x3 on LunarLander)
     tau: 0.1                     # paper: Polyak 0.1
@@ -39,6 +40,7 @@ defaults:
     eps_steps: 1500              # ours: linear 1 -> 0.05 over 1500 steps
     validate_every: 50
     validate_episodes: 3         # ours: one episode jumps by +-100 (feasibility.md)
+    next_lattice: same           # METHOD.md eq. 8: s' is evaluated on the L_i that evaluated s
   es:
     generations: 50              # paper: 50 generations (x3 on LunarLander)
     mu: 20                       # ours: feasibility.md: mu 20 / sigma 0.2 moved, mu 10 / sigma 0.05 did not
