@@ -38,10 +38,10 @@ reproduce: $(STAMP)
 	for e in pretraining table1 table2 table3 table4 table5 lunarlander; do \
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE); exit $${status:-0}
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(RESULTS)/report; exit $${status:-0}
 
 report: $(STAMP)
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE)
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(RESULTS)/report
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run

@@ -226,7 +226,7 @@ def _fit(
     """Batched weighted log-linear fit; see ``inverse_correlation_length`` for the rules.
 
     ``anchored`` fits ``log C(r) = -r / xi`` (the line through ``C(0) = 1``, no amplitude)
-    instead of ``log A - r / xi``.
+    instead of ``log A - r / xi``, unweighted, on every r of the window with ``log(floor + C^+)``.
 
     Args:
         r: float tensor [R]; c: float tensor [..., R].
@@ -255,10 +255,14 @@ def _fit(
 
     kappa_none = torch.full_like(sw, math.log(1.0 / floor) / max(fit_min, 1.0))
     if anchored:
-        srr = (w * r.square()).sum(dim=-1)
-        some = n_points >= 1
-        kappa = torch.where(some, -(w * r * y).sum(dim=-1) / torch.where(some, srr, torch.ones_like(srr)), kappa_none)
-        return kappa.clamp_min(1.0 / max_xi), some
+        # every r of the window counts, equally, with log(floor + C^+): a point cannot leave the
+        # fit by dropping below the floor, and a weight C^2 cannot make low points irrelevant
+        # (both were found and exploited by explicit pre-training: C(r) = [1, .01, .96, .15, .93])
+        window = (r >= fit_min) & (r <= fit_max)
+        y_all = torch.log(floor + c.clamp_min(0.0))
+        rw = torch.where(window, r, torch.zeros_like(r))
+        kappa = -(rw * y_all).sum(dim=-1) / rw.square().sum().clamp_min(1e-12)
+        return kappa.clamp_min(1.0 / max_xi), torch.ones_like(kappa, dtype=torch.bool)
     kappa = torch.where(several, kappa_ls, torch.where(single, kappa_one, kappa_none))
     return kappa.clamp_min(1.0 / max_xi), several | single
 
@@ -283,10 +287,12 @@ def fit_inverse_correlation_length(
 ) -> torch.Tensor:
     """``1 / xi`` of given profiles, by the fit of ``inverse_correlation_length``.
 
-    ``anchored=True`` fits ``log C(r) = -r / xi`` through ``C(0) = 1`` (no free amplitude):
-    a profile that rises after r = 1 (e.g. [1, 0.08, 0.21, 0.18]) then scores a short xi,
-    where the free fit clamps it to ``max_xi`` with zero gradient, a minimum of ``1/xi`` that
-    an NCA trained on it finds (measured: explicit pre-training, 8x8, reaches it in 50 steps).
+    ``anchored=True`` fits ``log C(r) = -r / xi`` through ``C(0) = 1`` (no free amplitude),
+    unweighted, on every r of the window with ``log(floor + max(C, 0))``: a loss that explicit
+    pre-training cannot game. Measured on 8x8: against the free fit the NCA learned a C(r) that
+    rises after r = 1 ([1, 0.08, 0.21, 0.18], clamped to ``max_xi`` with zero gradient); against
+    a C^2-weighted anchored fit, a period-2 pattern ([1, 0.01, 0.96, 0.15, 0.93]) whose low
+    points weigh nothing. Both score a short xi here.
 
     Args:
         r: float tensor [R] of distances.

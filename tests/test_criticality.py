@@ -129,8 +129,8 @@ def test_fit_recovers_exact_exponential():
 def test_anchored_fit_recovers_a_pure_exponential_and_is_not_gamed_by_a_rising_profile():
     r = torch.arange(5, dtype=torch.float64)
     for xi in (0.7, 2.0, 6.0):
-        kappa = fit_inverse_correlation_length(r, torch.exp(-r / xi), floor=1e-6, anchored=True)
-        assert kappa.item() == pytest.approx(1.0 / xi, rel=1e-10)
+        kappa = fit_inverse_correlation_length(r, torch.exp(-r / xi), floor=1e-9, anchored=True)
+        assert kappa.item() == pytest.approx(1.0 / xi, rel=1e-6)
     rising = torch.tensor([1.0, 0.08, 0.21, 0.18, 0.19], dtype=torch.float64, requires_grad=True)
     free = fit_inverse_correlation_length(r, rising, fit_max=3.0)
     anchored = fit_inverse_correlation_length(r, rising, fit_max=3.0, anchored=True)
@@ -138,6 +138,10 @@ def test_anchored_fit_recovers_a_pure_exponential_and_is_not_gamed_by_a_rising_p
     assert 0.5 < anchored.item() < 2.5  # -log C(r) / r is 2.5, 0.78, 0.57 at r = 1, 2, 3
     anchored.backward()
     assert rising.grad[1:4].lt(0).all()  # raising any C(r) lowers 1/xi: a gradient to follow
+    assert rising.grad[4] == 0  # outside the window
+    checkerboard = torch.tensor([1.0, 0.005, 0.96, 0.005, 0.93], dtype=torch.float64)
+    assert fit_inverse_correlation_length(r, checkerboard, fit_max=3.0, anchored=True).item() > 1.0
+    assert fit_inverse_correlation_length(r, checkerboard, fit_max=3.0).item() < 0.05  # free fit: xi > 20
 
 
 def test_synthetic_fields_are_ranked_and_recovered():
