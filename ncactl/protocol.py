@@ -62,14 +62,16 @@ class ProtocolSummary:
 
 def expand(experiments: Experiments, names: list[str], *, scale: str, seeds: int | None = None,
            seed: int | None = None, variants: list[str] | None = None) -> list[Job]:
-    """Jobs of the named experiments: every variant (or the given ones) x seeds."""
+    """Jobs of the named experiments: every variant (or the given ones) x seeds, seed-major, so a
+    protocol stopped part-way has the same seeds of every variant (a comparable partial table)."""
     jobs = []
     for name in names:
         entry = experiments.entry(name)
-        for variant in variants or entry.variants:
-            spec = experiments.resolve(name, variant, scale)
-            chosen = [seed] if seed is not None else range(seeds if seeds is not None else spec.seeds)
-            jobs.extend(Job(spec, k, scale) for k in chosen)
+        specs = [experiments.resolve(name, variant, scale) for variant in variants or entry.variants]
+        count = max(spec.seeds for spec in specs)
+        chosen = [seed] if seed is not None else range(seeds if seeds is not None else count)
+        jobs.extend(Job(spec, k, scale) for k in chosen for spec in specs
+                    if seed is not None or seeds is not None or k < spec.seeds)
     return jobs
 
 

@@ -257,3 +257,9 @@ def test_a_training_shared_by_two_experiments_runs_once_and_is_copied(tiny_file:
     assert store.manifest(copy)["finished"] > manifest["finished"]  # recopied from the fresh training
     again = run_jobs(expand(experiments, ["table2"], scale="full", seed=0, variants=["new"]), store, force=True)
     assert again.count("done") == 1  # forced on its own, it trains
+
+
+def test_jobs_are_seed_major_so_a_partial_protocol_has_every_variant(tiny_file: Path) -> None:
+    jobs = expand(load_experiments(tiny_file), ["table3"], scale="full", seeds=3)
+    assert [(j.seed, j.spec.variant) for j in jobs] == [
+        (0, "standard"), (0, "implicit"), (1, "standard"), (1, "implicit"), (2, "standard"), (2, "implicit")]
