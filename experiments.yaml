@@ -108,6 +108,9 @@ experiments:
 
 scales:
   full: {}                       # the paper's protocol counts with the sizes above
+  long:                          # ours: 3x the paper's DDQN steps and ES generations, the budget at which DDQN learned
+    ddqn: {steps: 10500}         # (table3/implicit seed 0: > 500 at step 4600; its best weights held 1441 steps on
+    es: {generations: 150}       #  average over 20 fresh episodes, 17 of 20 above 500); the paper's 3500 never passed 500
   full-lattices4:                # full, with 4 lattice configurations per transition (readout noise, feasibility.md)
     ddqn: {lattices: 4}
   smoke:                         # a first look in minutes: tiny budgets, 2 seeds

@@ -32,7 +32,7 @@ console = Console(stderr=True)
 
 ExperimentsOpt = Annotated[Path, typer.Option("--experiments", help="experiment spec file")]
 ResultsOpt = Annotated[Path, typer.Option("--results", help="results directory (the store)")]
-ScaleOpt = Annotated[str, typer.Option("--scale", help="named scale from experiments.yaml: smoke | full")]
+ScaleOpt = Annotated[str, typer.Option("--scale", help="named scale from experiments.yaml: smoke | full | long | full-lattices4")]
 SeedsOpt = Annotated[int | None, typer.Option("--seeds", min=1, help="run seeds 0..N-1 (default: the spec's)")]
 SeedOpt = Annotated[int | None, typer.Option("--seed", min=0, help="run this one seed")]
 WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="parallel jobs (one torch thread each)")]
