@@ -74,12 +74,16 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
                            "(median over replicas, IQR band); exact Tc = 2.269 solid, the thesis's 2.18 dashed."),
                           ("ising_correlation_profiles.png",
                            "Fig. 2: dynamic correlation C(r) of the 2D Ising model below, at and above Tc.")):
-        path = out / "figures" / name
-        if path.is_file():
-            extra.append((path, caption))
+        for path in (out / "figures" / name, store.root / "report" / "figures" / name):
+            if path.is_file():
+                extra.append((path, caption))
+                break
     notes = (f"Rendered by `ncactl report` from {len(frame)} stored runs under `{store.runs}`, "
              f"against the seeds of scale `{scale}`. "
              f"Our numbers beside the thesis's; thresholds and definitions as in METHOD.md section 7.")
+    findings = store.root / "FINDINGS.md"  # hand-written reading of the tables below, committed with results/
+    if findings.is_file():
+        notes += "\n\n" + findings.read_text().strip()
     path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
                         experiments=_experiment_table(experiments, scale), lattices=_lattices(store, frame),
                         extra_figures=extra, notes=notes, validation_stage="validation")

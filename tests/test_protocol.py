@@ -263,3 +263,15 @@ def test_jobs_are_seed_major_so_a_partial_protocol_has_every_variant(tiny_file: 
     jobs = expand(load_experiments(tiny_file), ["table3"], scale="full", seeds=3)
     assert [(j.seed, j.spec.variant) for j in jobs] == [
         (0, "standard"), (0, "implicit"), (1, "standard"), (1, "implicit"), (2, "standard"), (2, "implicit")]
+
+
+def test_report_includes_the_committed_findings_and_renders_each_scale(tiny_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", seed=0, variants=["implicit"]),
+             Store(results, "smoke"))
+    (results / "FINDINGS.md").write_text("## Findings\n\nImplicit beats standard in table `zz-marker`.\n")
+    result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
+                                      "--scale", "smoke", "--no-sync-mlflow"])
+    assert result.exit_code == 0, result.output
+    text = (results / "scales" / "smoke" / "report" / "REPORT.md").read_text()
+    assert "zz-marker" in text and "1 stored runs" in text
