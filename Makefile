@@ -7,6 +7,8 @@ SCALE  ?= full
 # a smoke run writes results-smoke/ so it never replaces full-scale run folders
 RESULTS ?= $(if $(filter smoke,$(SCALE)),results-smoke,results)
 WORKERS ?= 2
+# full and smoke: <results>/report; any other scale: its own folder beside its run tree
+REPORT_OUT := $(if $(filter full smoke,$(SCALE)),$(RESULTS)/report,$(RESULTS)/scales/$(SCALE)/report)
 STAMP  := $(VENV)/.installed
 SMOKE_ISING := --size 16 --equilibration 200 --record 200 --replicas 4 --temperatures 1.9,2.1,2.27,2.5,3.0
 
@@ -38,10 +40,10 @@ reproduce: $(STAMP)
 	for e in pretraining table1 table2 table3 table4 table5 lunarlander; do \
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(RESULTS)/report; exit $${status:-0}
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(REPORT_OUT); exit $${status:-0}
 
 report: $(STAMP)
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(RESULTS)/report
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(REPORT_OUT)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run

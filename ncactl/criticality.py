@@ -292,7 +292,8 @@ def fit_inverse_correlation_length(
     pre-training cannot game. Measured on 8x8: against the free fit the NCA learned a C(r) that
     rises after r = 1 ([1, 0.08, 0.21, 0.18], clamped to ``max_xi`` with zero gradient); against
     a C^2-weighted anchored fit, a period-2 pattern ([1, 0.01, 0.96, 0.15, 0.93]) whose low
-    points weigh nothing. Both score a short xi here.
+    points weigh nothing. Both score a short xi here. A negative C(r) (anticorrelation) sits at
+    ``log(floor)`` with zero gradient of its own; the other points of the window still move.
 
     Args:
         r: float tensor [R] of distances.

@@ -12,7 +12,8 @@ One loop, read top to bottom. Per optimisation step:
    the same configurations ``L_i`` that evaluated ``s`` (METHOD.md; option ``next_lattice:
    after`` starts s' from the lattice after processing s instead, the Bellman backup of a
    recurrent controller whose memory is the lattice).
-   The loss is the MSE summed over the N lattices, plus the bound penalty; AdamW; Polyak
+   The loss is the MSE (or Huber, ``td_loss``) summed over the N lattices, plus the bound
+   penalty; gradients norm-clipped (or normalised per tensor, ``grad_norm``); AdamW; Polyak
    averaging (tau) of the target network after every step;
 3. validate every V steps: greedy, fresh resets, fresh lattices, up to max_steps.
 

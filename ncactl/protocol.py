@@ -46,6 +46,7 @@ class Outcome:
     #              "reused" (the same training was done under another experiment / variant: copied)
     reason: str = ""
     wall_s: float = 0.0
+    job_key: tuple[str, str] | None = None  # (scale, training key) of the job
 
 
 @dataclass
@@ -181,8 +182,16 @@ def run_locked(job: Job, store_root: str, force: bool,
     """Run a job unless it is done or another process holds it (the unit every executor calls).
 
     With ``reuse`` (default: unless forced) a job whose training is stored under another
-    experiment / variant copies that run folder instead of training again.
+    experiment / variant copies that run folder instead of training again. A copy is not
+    refreshed when its source is later rerun with ``--force``; force the copy's experiment too.
     """
+    outcome = _run_locked(job, store_root, force, progress, reuse)
+    outcome.job_key = (job.scale, training_key(job.spec, job.seed))
+    return outcome
+
+
+def _run_locked(job: Job, store_root: str, force: bool, progress: records.Progress,
+                reuse: bool | None) -> Outcome:
     torch.set_num_threads(1)
     store = Store(store_root, job.scale)
     lock = store.job_lock(job.spec, job.seed)
@@ -196,8 +205,11 @@ def run_locked(job: Job, store_root: str, force: bool,
         reuse = not force if reuse is None else reuse
         source = store.find_training(job.spec, job.seed) if reuse else None
         if source is not None:
-            store.reuse_run(job.spec, job.seed, source, time.time())
-            return Outcome(job.name, "reused")
+            try:
+                store.reuse_run(job.spec, job.seed, source, time.time())
+                return Outcome(job.name, "reused")
+            except OSError:  # the source moved under us (rerun elsewhere with --force): train instead
+                pass
         return execute(job, store, progress)
     finally:
         lock.release()
@@ -229,7 +241,14 @@ def run_jobs(jobs: list[Job], store: Store, *, workers: int = 1, backend: str = 
             futures = [pool.submit(run_locked, job, root, force) for job in first]
             for future in as_completed(futures):
                 _record(summary, on_outcome, future.result())
+    status = {o.job_key: o.status for o in summary.outcomes}
     for job in later:  # copies of what ``first`` just trained (with --force: retrained), in this process
+        first_status = status.get((job.scale, training_key(job.spec, job.seed)))
+        if first_status in ("failed", "busy"):  # never retrain serially what the pool could not finish
+            _record(summary, on_outcome, Outcome(job.name, first_status, "same training as a job that " +
+                                                 ("failed" if first_status == "failed" else "another process holds"),
+                                                 job_key=(job.scale, training_key(job.spec, job.seed))))
+            continue
         _record(summary, on_outcome, run_locked(job, root, force, reuse=True))
     return summary
 

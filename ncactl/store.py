@@ -235,8 +235,9 @@ class Store:
         write_json(spec.model_dump(mode="json"), tmp / "spec.json")
         manifest = dict(self.manifest(source) or {})
         manifest.update(run_id=run_id(spec, seed), experiment=spec.experiment, variant=spec.variant,
-                        reused_from=str(source.relative_to(self.runs)), started=started, finished=time.time(),
-                        command=sys.argv, reused_by_commit=git_commit())
+                        reused_from=str(source.relative_to(self.runs)), source_started=manifest.get("started"),
+                        source_finished=manifest.get("finished"), started=started, finished=time.time(),
+                        command=sys.argv, reused_by_commit=git_commit())  # wall_s stays the training's
         write_json(manifest, tmp / "manifest.json")
         self._replace(final, tmp, seed)
         return final
@@ -313,7 +314,7 @@ def read_run(folder: Path) -> dict[str, Any]:
 
 
 def runs_dataset(store: Store, name: str | None = None):
-    """The whole ``runs/`` tree as one ``pyarrow.dataset`` (Hive partitions experiment/variant/seed).
+    """This scale's run tree as one ``pyarrow.dataset`` (Hive partitions experiment/variant/seed).
 
     ``name`` restricts it to one table (``"metrics"``, ``"evals"``, ...); without it every Parquet
     file is read under the union of their schemas (columns a file lacks are null). Non-Parquet

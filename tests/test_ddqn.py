@@ -265,3 +265,29 @@ def test_next_state_is_evaluated_on_the_chosen_lattices(make_spec, monkeypatch, 
         expected = before if next_lattice == "same" else after
         assert torch.equal(used, expected)
         assert not torch.equal(before, after)  # the two choices differ, so the test can tell
+
+
+def test_per_tensor_normalisation_gives_unit_norm_gradients_and_clip_bounds_the_total(make_spec):
+    from ncactl.ddqn import condition_gradients
+
+    spec = make_spec({"ddqn": {"grad_norm": "per_tensor"}}).ddqn
+    params = [torch.nn.Parameter(torch.zeros(3, 4)), torch.nn.Parameter(torch.zeros(5))]
+    params[0].grad, params[1].grad = torch.full((3, 4), 7.0), torch.full((5,), 1e-3)
+    condition_gradients(params, spec)
+    assert [round(float(p.grad.norm()), 5) for p in params] == [1.0, 1.0]
+    params[0].grad, params[1].grad = torch.full((3, 4), 7.0), torch.full((5,), 1e-3)
+    condition_gradients(params, make_spec({"ddqn": {"grad_clip": 2.0}}).ddqn)
+    assert float(torch.cat([p.grad.flatten() for p in params]).norm()) == pytest.approx(2.0, rel=1e-5)
+
+
+def test_td_error_loss_mse_and_huber_by_hand():
+    from ncactl.ddqn import td_error_loss
+
+    q_taken = torch.tensor([[1.0, 3.0], [0.5, -2.0]])  # [B=2, N=2]
+    q_star = torch.tensor([1.5, 0.0])
+    errors = q_taken - q_star.unsqueeze(1)  # [[-0.5, 1.5], [0.5, -2.0]]
+    mse = errors.square().mean(dim=0).sum()
+    huber = torch.where(errors.abs() < 1, 0.5 * errors.square(), errors.abs() - 0.5).mean(dim=0).sum()
+    assert float(td_error_loss(q_taken, q_star, "mse")) == pytest.approx(float(mse))
+    assert float(td_error_loss(q_taken, q_star, "huber")) == pytest.approx(float(huber))
+    assert float(huber) < float(mse)

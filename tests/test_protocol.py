@@ -254,7 +254,8 @@ def test_a_training_shared_by_two_experiments_runs_once_and_is_copied(tiny_file:
     assert run_jobs(shared, store).count("skipped") == 2  # a rerun does nothing
     forced = run_jobs(shared, store, force=True)
     assert sorted(o.status for o in forced.outcomes) == ["done", "reused"]
-    assert store.manifest(copy)["finished"] > manifest["finished"]  # recopied from the fresh training
+    source = store.manifest(store.run_dir("table3", "implicit", 0))
+    assert store.manifest(copy)["source_finished"] == source["finished"] > manifest["source_finished"]  # recopied
     again = run_jobs(expand(experiments, ["table2"], scale="full", seed=0, variants=["new"]), store, force=True)
     assert again.count("done") == 1  # forced on its own, it trains
 
@@ -269,7 +270,7 @@ def test_report_includes_the_committed_findings_and_renders_each_scale(tiny_file
     results = tmp_path / "results"
     run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", seed=0, variants=["implicit"]),
              Store(results, "smoke"))
-    (results / "FINDINGS.md").write_text("## Findings\n\nImplicit beats standard in table `zz-marker`.\n")
+    (results / "scales" / "smoke" / "FINDINGS.md").write_text("## Findings\n\nImplicit beats standard `zz-marker`.\n")
     result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
                                       "--scale", "smoke", "--no-sync-mlflow"])
     assert result.exit_code == 0, result.output
