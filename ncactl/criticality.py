@@ -234,6 +234,8 @@ def _fit(
     Returns:
         kappa: float tensor [...] (1/xi); has_points: bool tensor [...] (at least one point).
     """
+    if anchored:
+        return _anchored_fit(r, c, fit_min=fit_min, fit_max=fit_max, floor=floor, max_xi=max_xi)
     c_det = c.detach()
     use = (r >= fit_min) & (r <= fit_max) & (c_det > floor)
     w_source = c_det if detach_weights else c
@@ -254,17 +256,21 @@ def _fit(
     kappa_one = -y_bar / torch.where(single, r_bar, torch.ones_like(r_bar))
 
     kappa_none = torch.full_like(sw, math.log(1.0 / floor) / max(fit_min, 1.0))
-    if anchored:
-        # every r of the window counts, equally, with log(floor + C^+): a point cannot leave the
-        # fit by dropping below the floor, and a weight C^2 cannot make low points irrelevant
-        # (both were found and exploited by explicit pre-training: C(r) = [1, .01, .96, .15, .93])
-        window = (r >= fit_min) & (r <= fit_max)
-        y_all = torch.log(floor + c.clamp_min(0.0))
-        rw = torch.where(window, r, torch.zeros_like(r))
-        kappa = -(rw * y_all).sum(dim=-1) / rw.square().sum().clamp_min(1e-12)
-        return kappa.clamp_min(1.0 / max_xi), torch.ones_like(kappa, dtype=torch.bool)
     kappa = torch.where(several, kappa_ls, torch.where(single, kappa_one, kappa_none))
     return kappa.clamp_min(1.0 / max_xi), several | single
+
+
+def _anchored_fit(r: torch.Tensor, c: torch.Tensor, *, fit_min: float, fit_max: float, floor: float,
+                  max_xi: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least squares of ``log(floor + C^+) = -r / xi`` over every r of the window, unweighted.
+
+    A point cannot leave the fit by dropping below the floor, and no C^2 weight makes low points
+    irrelevant (explicit pre-training exploited both: C(r) = [1, .01, .96, .15, .93]).
+    """
+    window = (r >= fit_min) & (r <= fit_max)
+    rw = torch.where(window, r, torch.zeros_like(r))
+    kappa = -(rw * torch.log(floor + c.clamp_min(0.0))).sum(dim=-1) / rw.square().sum().clamp_min(1e-12)
+    return kappa.clamp_min(1.0 / max_xi), torch.ones_like(kappa, dtype=torch.bool)
 
 
 def _check_fit_args(floor: float, max_xi: float) -> None:

@@ -24,7 +24,7 @@ import torch
 
 from ncactl import records
 from ncactl.specs import Experiments, RunSpec
-from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, training_key
+from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
 
 @dataclass(frozen=True)
@@ -35,8 +35,7 @@ class Job:
 
     @property
     def name(self) -> str:
-        at = "" if self.scale == FULL_SCALE else f"@{self.scale}"
-        return f"{self.spec.experiment}{at}/{self.spec.variant}/seed={self.seed}"
+        return f"{self.spec.experiment}{scale_suffix(self.scale)}/{self.spec.variant}/seed={self.seed}"
 
 
 @dataclass
@@ -46,7 +45,6 @@ class Outcome:
     #              "reused" (the same training was done under another experiment / variant: copied)
     reason: str = ""
     wall_s: float = 0.0
-    job_key: tuple[str, str] | None = None  # (scale, training key) of the job
 
 
 @dataclass
@@ -185,13 +183,6 @@ def run_locked(job: Job, store_root: str, force: bool,
     experiment / variant copies that run folder instead of training again. A copy is not
     refreshed when its source is later rerun with ``--force``; force the copy's experiment too.
     """
-    outcome = _run_locked(job, store_root, force, progress, reuse)
-    outcome.job_key = (job.scale, training_key(job.spec, job.seed))
-    return outcome
-
-
-def _run_locked(job: Job, store_root: str, force: bool, progress: records.Progress,
-                reuse: bool | None) -> Outcome:
     torch.set_num_threads(1)
     store = Store(store_root, job.scale)
     lock = store.job_lock(job.spec, job.seed)
@@ -241,26 +232,26 @@ def run_jobs(jobs: list[Job], store: Store, *, workers: int = 1, backend: str = 
             futures = [pool.submit(run_locked, job, root, force) for job in first]
             for future in as_completed(futures):
                 _record(summary, on_outcome, future.result())
-    status = {o.job_key: o.status for o in summary.outcomes}
-    for job in later:  # copies of what ``first`` just trained (with --force: retrained), in this process
-        first_status = status.get((job.scale, training_key(job.spec, job.seed)))
-        if first_status in ("failed", "busy"):  # never retrain serially what the pool could not finish
-            _record(summary, on_outcome, Outcome(job.name, first_status, "same training as a job that " +
-                                                 ("failed" if first_status == "failed" else "another process holds"),
-                                                 job_key=(job.scale, training_key(job.spec, job.seed))))
+    status = {o.job: o.status for o in summary.outcomes}
+    for job, original in later:  # copies of what ``first`` just trained (with --force: retrained), here
+        if status[original.name] in ("failed", "busy"):  # never retrain serially what the pool could not finish
+            why = "failed" if status[original.name] == "failed" else "is held by another process"
+            _record(summary, on_outcome, Outcome(job.name, status[original.name], f"same training as {original.name}, which {why}"))
             continue
         _record(summary, on_outcome, run_locked(job, root, force, reuse=True))
     return summary
 
 
-def split_duplicates(jobs: list[Job]) -> tuple[list[Job], list[Job]]:
-    """(the first job of every training, the jobs that repeat a training of an earlier one)."""
-    seen: set[tuple[str, str]] = set()
+def split_duplicates(jobs: list[Job]) -> tuple[list[Job], list[tuple[Job, Job]]]:
+    """(the first job of every training, (job, its first job) for each job repeating a training)."""
+    originals: dict[tuple[str, str], Job] = {}
     first, later = [], []
     for job in jobs:
-        key = (job.scale, training_key(job.spec, job.seed))
-        (later if key in seen else first).append(job)
-        seen.add(key)
+        original = originals.setdefault((job.scale, training_key(job.spec, job.seed)), job)
+        if original is job:
+            first.append(job)
+        else:
+            later.append((job, original))
     return first, later
 
 

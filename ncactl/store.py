@@ -140,6 +140,11 @@ class RunRecorder:
 FULL_SCALE = "full"
 
 
+def scale_suffix(scale: str) -> str:
+    """"" at scale full, "@<scale>" otherwise: how job names and MLflow experiments show a scale."""
+    return "" if scale == FULL_SCALE else f"@{scale}"
+
+
 class Store:
     """A results directory, seen at one scale: each scale has its own run tree, so a run at one
     scale never replaces a run at another; the pre-training cache (content-hashed) is shared."""
@@ -206,7 +211,8 @@ class Store:
             (tmp / "model.pt").write_bytes(model)
         manifest = {
             "run_id": run_id(spec, seed), "experiment": spec.experiment, "variant": spec.variant,
-            "seed": seed, "scale": self.scale, "training_key": training_key(spec, seed), "git_commit": git_commit(), "code_version": CODE_VERSION,
+            "seed": seed, "scale": self.scale, "training_key": training_key(spec, seed),
+            "git_commit": git_commit(), "code_version": CODE_VERSION,
             "versions": dict(package_versions()), "command": command if command is not None else sys.argv,
             "started": started, "finished": time.time(), "wall_s": time.time() - started,
             "status": status, "reason": reason, "summary": summary or {},
@@ -408,8 +414,7 @@ def _mirror(store: Store, uri: str) -> int:
         manifest = scaled.manifest(folder)
         if not manifest:
             continue
-        suffix = "" if scaled.scale == FULL_SCALE else f"@{scaled.scale}"
-        name = f"ncactl/{manifest['experiment']}{suffix}"
+        name = f"ncactl/{manifest['experiment']}{scale_suffix(scaled.scale)}"
         experiment = client.get_experiment_by_name(name)
         experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
         existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'", max_results=1)

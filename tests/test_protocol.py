@@ -233,7 +233,7 @@ def test_a_training_shared_by_two_experiments_runs_once_and_is_copied(tiny_file:
     shared = expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"]) + \
         expand(experiments, ["table2"], scale="full", seed=0, variants=["new"])
     assert training_key(shared[0].spec, 0) == training_key(shared[1].spec, 0)
-    assert split_duplicates(shared) == ([shared[0]], [shared[1]])
+    assert split_duplicates(shared) == ([shared[0]], [(shared[1], shared[0])])
     # the premise: trained separately (no reuse), the two give the same numbers
     alone = [Store(tmp_path / name) for name in ("a", "b")]
     for store, job in zip(alone, shared, strict=True):
