@@ -48,7 +48,6 @@ defaults:
     p0: 0.05                     # paper
     tensor_fraction: 0.1         # paper: 10% of the tensors
     rule: lognormal              # METHOD.md: the paper's literal rule pushes p to 1 at once
-    episodes: 2
 
 variants:
   # architectures (Tables I-II); parameter counts are matched by widening the core
@@ -62,7 +61,13 @@ variants:
   explicit: {pretrain: {method: explicit}}
   # control training (Table V, LunarLander)
   ddqn: {control: ddqn}
-  es: {control: es}
+  es:
+    control: es
+    # ours: episodes per fitness evaluation. Set here, not in the defaults, so DDQN specs (and run ids) keep
+    # the ESSpec default. Measured from standard pre-training (seed 0, 50 generations): best fitness 71 / 114 / 124
+    # with 2 / 4 / 8 episodes, population mean 39 / 59 / 78; the best individual of the 2-episode run flipped the
+    # sign of its response to the pole angle from one fresh lattice to the next, and 2 episodes could not see it.
+    es: {episodes: 4}
 
 experiments:
   pretraining:
