@@ -1,7 +1,7 @@
 """``ncactl report``: read the Parquet store, hand the frames to the report package.
 
 Reads only Parquet and manifests (never MLflow, never torch). Unreadable files are named and
-skipped; missing runs are listed in REPORT.md.
+skipped; missing runs, and stale ones (spec or code changed since they ran), are listed in REPORT.md.
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from ncactl.report import write_report
-from ncactl.specs import Experiments
-from ncactl.store import Store, collect, summaries
+from ncactl.specs import Experiments, SpecError
+from ncactl.store import FULL_SCALE, Store, collect, run_id, summaries
 
 
 def _experiment_table(experiments: Experiments, scale: str) -> dict[str, dict]:
@@ -53,6 +53,34 @@ def _lattices(store: Store, frame: pd.DataFrame) -> pd.DataFrame | None:
     return pd.concat(rows, ignore_index=True) if rows else None
 
 
+def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tuple[pd.Series, list[str]]:
+    """Which stored runs no longer match experiments.yaml and the code version.
+
+    A run is current when its manifest's run id equals the id its experiment, variant and seed
+    resolve to now; anything else (a changed spec, a bumped CODE_VERSION, an experiment or
+    variant no longer in the file) is stale and must not enter a table.
+
+    Returns:
+        (bool Series over ``frame``'s rows, True = current; one line per stale run).
+    """
+    current, lines = [], []
+    scale_option = "" if scale == FULL_SCALE else f" --scale {scale}"
+    for row in frame.itertuples(index=False):
+        where = f"`{row.experiment}` / `{row.variant}` / seed {row.seed}"
+        try:
+            expected = run_id(experiments.resolve(row.experiment, row.variant, scale), int(row.seed))
+        except (SpecError, KeyError, ValueError):
+            current.append(False)
+            lines.append(f"{where}: stale, no longer in experiments.yaml (left out)")
+            continue
+        current.append(row.run_id == expected)
+        if row.run_id != expected:
+            lines.append(f"{where}: stale, its spec or code version differs from the current one "
+                         f"(left out; rerun with `ncactl train {row.experiment} --variant {row.variant} "
+                         f"--seed {row.seed}{scale_option}`, which reruns it)")
+    return pd.Series(current, index=frame.index, dtype=bool), lines
+
+
 def build_report(store: Store, experiments: Experiments, out: Path | None = None,
                  scale: str = "full") -> tuple[Path, list[str]]:
     """Write the report; return (REPORT.md path, unreadable files skipped).
@@ -68,6 +96,13 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
         bad_runs = {p.split(":")[0].rsplit("/", 1)[0] for p in bad_evals + bad_metrics}
         keep = [str(store.run_dir(r.experiment, r.variant, r.seed)) not in bad_runs for r in frame.itertuples()]
         frame = frame[keep]
+    stale: list[str] = []
+    if not frame.empty:
+        current, stale = stale_runs(frame, experiments, scale)
+        frame = frame[current]
+        if metrics is not None and len(metrics):
+            keys = ["experiment", "variant", "seed"]
+            metrics = metrics.merge(frame[keys].drop_duplicates(), on=keys, how="inner")
     extra = []
     for name, caption in (("ising_xi_vs_temperature.png",
                            "Fig. 1: correlation length of the 2D Ising model against temperature "
@@ -86,5 +121,5 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
         notes += "\n\n" + findings.read_text().strip()
     path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
                         experiments=_experiment_table(experiments, scale), lattices=_lattices(store, frame),
-                        extra_figures=extra, notes=notes, validation_stage="validation")
+                        extra_figures=extra, missing=stale, notes=notes, validation_stage="validation")
     return path, problems

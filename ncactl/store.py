@@ -379,7 +379,8 @@ def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
         rows.append({"experiment": manifest["experiment"], "variant": manifest["variant"],
                      "seed": manifest["seed"], "status": manifest["status"],
                      "reason": manifest.get("reason", ""), "wall_s": manifest.get("wall_s"),
-                     "git_commit": manifest.get("git_commit"), **manifest.get("summary", {})})
+                     "git_commit": manifest.get("git_commit"), "run_id": manifest.get("run_id"),
+                     **manifest.get("summary", {})})
     return pd.DataFrame(rows), problems
 
 

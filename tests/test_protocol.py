@@ -276,3 +276,16 @@ def test_report_includes_the_committed_findings_and_renders_each_scale(tiny_file
     assert result.exit_code == 0, result.output
     text = (results / "scales" / "smoke" / "report" / "REPORT.md").read_text()
     assert "zz-marker" in text and "1 stored runs" in text
+
+
+def test_report_leaves_out_runs_whose_spec_changed_since_they_ran(tiny_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", seed=0), Store(results, "smoke"))
+    changed = deep_merge(TINY_FILE, {"variants": {"implicit": {"pretrain": {"method": "implicit", "steps": 5}}}})
+    tiny_file.write_text(yaml.safe_dump(changed))
+    result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
+                                      "--scale", "smoke", "--no-sync-mlflow"])
+    assert result.exit_code == 0, result.output
+    text = (results / "scales" / "smoke" / "report" / "REPORT.md").read_text()
+    assert "1 stored runs" in text
+    assert "`table3` / `implicit` / seed 0: stale" in text and "/ `standard` / seed 0: stale" not in text
