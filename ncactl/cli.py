@@ -26,7 +26,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Train neural cellular automata as robot controllers and reproduce the thesis "
                        "'Critically Pre-Trained NCA as Robot Controllers'. Specs live in experiments.yaml; "
                        "results in results/ (Parquet is the source of truth, MLflow a mirror).")
-criticality_app = typer.Typer(no_args_is_help=True, help="Criticality tools: the Ising validation (Figs. 1-2).")
+criticality_app = typer.Typer(no_args_is_help=True, help="Criticality tools: the Ising validation (Figs. 1-2) and the input reach of a trained NCA.")
 app.add_typer(criticality_app, name="criticality")
 console = Console(stderr=True)
 
@@ -219,6 +219,33 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
 
     added = mirror_to_mlflow(Store(results), mlflow_uri)
     console.print(f"{added} runs mirrored to MLflow")
+
+
+@criticality_app.command("reach")
+def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training or a control run), or a run id")],
+          samples: Annotated[int, typer.Option("--samples", min=16, help="random observations (fresh lattices)")] = 512,
+          weights: Annotated[str, typer.Option("--weights", help="final | best")] = "final",
+          seed: Annotated[int, typer.Option("--seed", min=0, help="seed of observations, lattices and fire masks")] = 0,
+          results: ResultsOpt = Path("results")) -> None:
+    """How much of the observation the output cells carry: R^2 of a linear fit, stored in reach.parquet.
+
+    Drives fresh lattices with random observations for two environment steps and regresses the
+    output cells' information channels on them. Near 1: a readout can act on the input; near 0
+    (chance is about n_obs / samples): the output cells are blind to it. Example:
+    `ncactl criticality reach results/runs/experiment=pretraining/variant=explicit/seed=0`.
+    """
+    from ncactl.evaluation_command import reach_of_run
+
+    try:
+        row = reach_of_run(run, Store(results), samples=samples, weights=weights, seed=seed)
+    except (StoreError, ValueError, SpecError) as error:
+        fail(str(error))
+    out = Table(title=f"{run}: input reach ({weights} weights, {samples} samples)")
+    measures = [c for c in row.columns if c not in ("weights", "samples", "seed")]
+    for column in measures:
+        out.add_column(column)
+    out.add_row(*(f"{float(row[c].iloc[0]):.3f}" for c in measures))
+    Console().print(out)
 
 
 @criticality_app.command("ising")

@@ -1,4 +1,6 @@
-"""``ncactl evaluate``: run a stored controller under a robustness condition, store the scores."""
+"""Commands on one stored controller: ``ncactl evaluate`` (episodes under a robustness condition)
+and ``ncactl criticality reach`` (what of the observation reaches the output cells); both store
+their rows as Parquet in the run folder."""
 
 from __future__ import annotations
 
@@ -73,3 +75,24 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
     return pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
                           "min": mine["score"].min(), "max": mine["score"].max(),
                           f"> {high:g}": int((mine["score"] > high).sum())}])
+
+
+def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: int) -> pd.DataFrame:
+    """Input reach (:func:`ncactl.reach.input_reach`) of a stored run; kept in ``reach.parquet``.
+
+    Returns:
+        one row: weights, samples, seed and the reach measures.
+    """
+    from ncactl.reach import input_reach
+
+    folder = find_run(store, run)
+    _, nca = load_controller(folder, weights)
+    measures = input_reach(nca.stacked(), nca, torch_generator(seed, "reach"), samples=samples)
+    row = pd.DataFrame([{"weights": weights, "samples": samples, "seed": seed, **measures}])
+    path = folder / "reach.parquet"
+    if path.is_file():
+        old = pd.read_parquet(path)
+        row = pd.concat([old[(old["weights"] != weights) | (old["samples"] != samples) | (old["seed"] != seed)], row],
+                        ignore_index=True)
+    write_parquet(row, path)
+    return row.tail(1)

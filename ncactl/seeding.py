@@ -24,6 +24,7 @@ STREAMS = (
     "env",  # training environment resets
     "eval",  # validation / evaluation episodes (seeds disjoint from training ones)
     "xi",  # the fixed protocol that measures xi during pre-training
+    "reach",  # the input-reach diagnostic (ncactl criticality reach)
 )
 
 EVAL_SEED_OFFSET = 2**31

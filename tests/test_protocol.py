@@ -289,3 +289,19 @@ def test_report_leaves_out_runs_whose_spec_changed_since_they_ran(tiny_file: Pat
     text = (results / "scales" / "smoke" / "report" / "REPORT.md").read_text()
     assert "1 stored runs" in text
     assert "`table3` / `implicit` / seed 0: stale" in text and "/ `standard` / seed 0: stale" not in text
+
+
+def test_reach_command_stores_one_row_per_setting(tiny_file: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "results", "smoke")
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", variants=["implicit"]), store)
+    folder = store.run_folders()[0]
+    runner = CliRunner()
+    for _ in range(2):
+        result = runner.invoke(app, ["criticality", "reach", str(folder), "--samples", "32", "--results", str(store.root)])
+        assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["criticality", "reach", str(folder), "--samples", "32", "--weights", "best",
+                                 "--results", str(store.root)])
+    assert result.exit_code == 0, result.output
+    rows = pd.read_parquet(folder / "reach.parquet")
+    assert list(rows["weights"]) == ["final", "best"]
+    assert rows["r2_max"].between(0, 1).all()
