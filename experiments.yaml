@@ -100,6 +100,14 @@ experiments:
     title: DDQN vs the (mu+lambda) evolution strategy (explicit pre-training, CartPole)
     variants: [ddqn, es]
     overrides: {pretrain: {method: explicit}}
+  es-start:
+    table: "ours"
+    title: the ES from each pre-training (new architecture, CartPole; not in the thesis, which starts ES from explicit only)
+    variants: [standard, implicit, explicit]
+    overrides:
+      seeds: 3                     # ours: a diagnostic beside Table V, not a thesis protocol
+      control: es
+      es: {episodes: 4}            # as the es variant
   lunarlander:
     table: "Figs. 19-20"
     title: DDQN vs ES on LunarLander-v3, 3x budget (explicit pre-training)
