@@ -241,10 +241,10 @@ def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training 
     except (StoreError, ValueError, SpecError) as error:
         fail(str(error))
     out = Table(title=f"{run}: input reach ({weights} weights, {samples} samples)")
-    measures = [c for c in row.columns if c not in ("weights", "samples", "seed")]
-    for column in measures:
-        out.add_column(column)
-    out.add_row(*(f"{float(row[c].iloc[0]):.3f}" for c in measures))
+    out.add_column("measure")
+    out.add_column("value", justify="right")
+    for column in (c for c in row.columns if c not in ("weights", "samples", "seed")):
+        out.add_row(column, f"{float(row[column].iloc[0]):.3f}")
     Console().print(out)
 
 
