@@ -67,7 +67,7 @@ variants:
     # the ESSpec default. Measured from standard pre-training (seed 0, 50 generations): best fitness 71 / 114 / 124
     # with 2 / 4 / 8 episodes, population mean 39 / 59 / 78; the best individual of the 2-episode run flipped the
     # sign of its response to the pole angle from one fresh lattice to the next, and 2 episodes could not see it.
-    es: {episodes: 4}
+    es: &es_fitness {episodes: 4}
 
 experiments:
   pretraining:
@@ -107,7 +107,7 @@ experiments:
     overrides:
       seeds: 3                     # ours: a diagnostic beside Table V, not a thesis protocol
       control: es
-      es: {episodes: 4}            # as the es variant
+      es: *es_fitness              # the es variant's fitness
   lunarlander:
     table: "Figs. 19-20"
     title: DDQN vs ES on LunarLander-v3, 3x budget (explicit pre-training)

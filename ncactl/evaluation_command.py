@@ -47,6 +47,17 @@ def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]
     return spec, nca
 
 
+def replace_rows(path: Path, rows: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
+    """Write ``rows`` into the Parquet file at ``path``, replacing stored rows with the same values
+    in ``keys`` (``rows`` must hold one combination of them); return the file's rows."""
+    if path.is_file():
+        old = pd.read_parquet(path)
+        same = (old[keys] == rows[keys].iloc[0]).all(axis=1)
+        rows = pd.concat([old[~same], rows], ignore_index=True)
+    write_parquet(rows, path)
+    return rows
+
+
 def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condition: str, weights: str,
                  gif: Path | None, seed: int) -> pd.DataFrame:
     """Evaluate; append rows to ``robustness.parquet`` in the run folder; return a summary table."""
@@ -60,12 +71,7 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
     rows = pd.DataFrame({"condition": condition, "weights": weights, "episode": np.arange(episodes),
                          "env_seed": seeds, "score": result.score[:, 0].astype(float),
                          "length": result.length[:, 0].astype(np.int64), "max_steps": max_steps})
-    path = folder / "robustness.parquet"
-    if path.is_file():
-        old = pd.read_parquet(path)
-        old = old[(old["condition"] != condition) | (old["weights"] != weights)]
-        rows = pd.concat([old, rows], ignore_index=True)
-    write_parquet(rows, path)
+    rows = replace_rows(folder / "robustness.parquet", rows, ["condition", "weights"])
     if gif is not None:
         from ncactl.animation import write_gif
 
@@ -89,10 +95,4 @@ def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: in
     _, nca = load_controller(folder, weights)
     measures = input_reach(nca.stacked(), nca, torch_generator(seed, "reach"), samples=samples)
     row = pd.DataFrame([{"weights": weights, "samples": samples, "seed": seed, **measures}])
-    path = folder / "reach.parquet"
-    if path.is_file():
-        old = pd.read_parquet(path)
-        row = pd.concat([old[(old["weights"] != weights) | (old["samples"] != samples) | (old["seed"] != seed)], row],
-                        ignore_index=True)
-    write_parquet(row, path)
-    return row.tail(1)
+    return replace_rows(folder / "reach.parquet", row, ["weights", "samples", "seed"]).tail(1)

@@ -69,12 +69,12 @@ def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tup
         where = f"`{row.experiment}` / `{row.variant}` / seed {row.seed}"
         try:
             expected = run_id(experiments.resolve(row.experiment, row.variant, scale), int(row.seed))
-        except (SpecError, KeyError, ValueError):
+        except SpecError:
             current.append(False)
             lines.append(f"{where}: stale, no longer in experiments.yaml (left out)")
             continue
         current.append(row.run_id == expected)
-        if row.run_id != expected:
+        if not current[-1]:
             lines.append(f"{where}: stale, its spec or code version differs from the current one "
                          f"(left out; rerun with `ncactl train {row.experiment} --variant {row.variant} "
                          f"--seed {row.seed}{scale_option}`, which reruns it)")
