@@ -9,7 +9,9 @@ All three share the lattice pool and the bound penalty and run N NCA steps per t
 - ``explicit``: random positions and inputs (redrawn every ``input_period`` NCA steps so the
   lattice is driven); after ``corr_warmup`` steps, ``corr_steps`` frames are recorded and the loss
   is ``1/xi`` of their dynamic correlation (section 6), plus the bound penalty. The post-process
-  is not trained in this stage.
+  is not trained in this stage. Option (ours, ``explicit_task_weight`` > 0): the implicit loss,
+  run on from the recorded lattices, is added with that weight and the post-process is trained,
+  because ``1/xi`` alone teaches the NCA to shut its inputs out (``ncactl criticality reach``).
 
 Every method logs its loss per step and the correlation length xi of the current NCA every
 ``xi_every`` steps, measured by one fixed protocol (:func:`measure_xi`) so the methods compare.
@@ -147,7 +149,7 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
     pool = LatticePool(p.pool_size, nspec, torch_generator(seed, "lattice"))
     inputs, fire = torch_generator(seed, "inputs"), torch_generator(seed, "fire")
     trained = [param for name, param in nca.params.items()
-               if not (p.method == "explicit" and name in POST_PROCESS_PARAMS)]
+               if not (p.method == "explicit" and p.explicit_task_weight == 0 and name in POST_PROCESS_PARAMS)]
     optimiser = torch.optim.Adam(trained, lr=p.lr)
     fixed_positions = flat_index(nca.input_cells, nspec.width)
     xi = measure_xi(nca.stacked(), nca, p, seed)
@@ -161,6 +163,11 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
             x, frames = driven_rollout(params, nca, x, p, inputs, fire)
             task = explicit_loss(frames, p)
             penalty = bound_penalty(frames, nspec)
+            if p.explicit_task_weight > 0:
+                positions = random_positions(p.batch, fixed_positions.numel(), nca, inputs)
+                mean_task, x = mean_target_loss(params, nca, x, p, positions, inputs, fire)
+                task = task + p.explicit_task_weight * mean_task
+                penalty = penalty + bound_penalty(x, nspec)
         else:
             positions = (fixed_positions if p.method == "standard"
                          else random_positions(p.batch, fixed_positions.numel(), nca, inputs))

@@ -29,8 +29,29 @@ class SpecError(ValueError):
     """A spec file or value is invalid; the message names the field or path."""
 
 
+ADDED = {"added": True}
+"""``Field(json_schema_extra=ADDED)`` marks a field added after runs were stored: while it holds its
+default it is left out of content hashes (:meth:`Spec.hash_payload`), so those runs keep their ids."""
+
+
 class Spec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    def hash_payload(self, **dump_options: Any) -> dict:
+        """``model_dump(mode="json")`` without the added fields that hold their defaults."""
+        return _drop_added_defaults(self, self.model_dump(mode="json", **dump_options))
+
+
+def _drop_added_defaults(model: Spec, payload: dict) -> dict:
+    for name, field in type(model).model_fields.items():
+        if name not in payload:
+            continue
+        value = getattr(model, name)
+        if isinstance(value, Spec):
+            _drop_added_defaults(value, payload[name])
+        elif field.json_schema_extra == ADDED and value == field.default:
+            del payload[name]
+    return payload
 
 
 class EnvSpec(Spec):
@@ -81,6 +102,10 @@ class PretrainSpec(Spec):
     explicit_fit: Literal["anchored", "free"] = Field(
         "anchored", description="explicit loss: fit C(r) = exp(-r/xi) through C(0) = 1 (METHOD.md's form; default) "
                                 "or with a free amplitude (the reference estimator, which a rising C(r) games)")
+    explicit_task_weight: float = Field(
+        0.0, ge=0.0, json_schema_extra=ADDED,
+        description="explicit: weight of the implicit mean-of-inputs MSE added to 1/xi (ours; 0: the thesis's loss). "
+                    "> 0 also trains the post-process: maximising xi alone shuts the inputs out (reach R^2 0.019)")
     xi_floor: float = Field(0.01, gt=0.0, lt=1.0, description="C(r) below this is noise and left out of the fit")
     xi_every: int = Field(25, ge=1, description="log xi every this many steps (xi needs its own rollout)")
     xi_success: float = Field(1.5, gt=0.0, description="a pre-training succeeds when its final xi exceeds this (and stays within the lattice size)")

@@ -80,21 +80,21 @@ def package_versions() -> dict[str, str]:
 
 def run_id(spec: RunSpec, seed: int) -> str:
     """Content hash of the resolved spec, the seed and the code version."""
-    return spec_hash({"spec": spec.model_dump(mode="json"), "seed": seed, "code": CODE_VERSION})
+    return spec_hash({"spec": spec.hash_payload(), "seed": seed, "code": CODE_VERSION})
 
 
 def training_key(spec: RunSpec, seed: int) -> str:
     """Content hash of what determines a run's numbers: the spec without its experiment / variant
     names and protocol seed count, the seed and the code version. Table I "new", Table II "new"
     and Table III "standard" are one training (the seed streams never see the names)."""
-    payload = spec.model_dump(mode="json", exclude={"experiment", "variant", "seeds"})
+    payload = spec.hash_payload(exclude={"experiment", "variant", "seeds"})
     return spec_hash({"spec": payload, "seed": seed, "code": CODE_VERSION})
 
 
 def pretrain_key(spec: RunSpec, seed: int) -> str:
     """Content hash of everything that determines pre-trained weights."""
-    return spec_hash({"env": spec.env.id, "nca": spec.nca.model_dump(mode="json"),
-                      "pretrain": spec.pretrain.model_dump(mode="json"), "seed": seed,
+    return spec_hash({"env": spec.env.id, "nca": spec.nca.hash_payload(),
+                      "pretrain": spec.pretrain.hash_payload(), "seed": seed,
                       "code": CODE_VERSION})
 
 

@@ -83,6 +83,19 @@ def test_explicit_does_not_change_the_post_process(make_spec, pre):
     assert "update_w" in changed and "update_b" in changed
 
 
+def test_explicit_with_a_task_weight_trains_the_post_process_and_adds_the_mean_target(make_spec):
+    spec = make_spec({"pretrain": {"method": "explicit", "explicit_task_weight": 2.0}})
+    plain = make_spec({"pretrain": {"method": "explicit"}})
+    fresh = build_nca(spec, 0).params
+    result, log = logged(spec)
+    _, plain_log = logged(plain)
+    for name in POST_PROCESS_PARAMS:
+        assert not torch.equal(result.state[name], fresh[name]), name
+    task, plain_task = ([values[records.PRETRAIN_TASK_LOSS] for _, values in calls
+                         if records.PRETRAIN_TASK_LOSS in values] for calls in (log, plain_log))
+    assert task[0] > plain_task[0]  # 1/xi of the same first rollout plus a positive MSE
+
+
 @pytest.mark.parametrize("method", ["standard", "implicit"])
 @pytest.mark.parametrize("pre", [True, False], ids=["pre", "no-pre"])
 def test_target_methods_train_the_readout(make_spec, method, pre):

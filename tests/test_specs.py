@@ -273,6 +273,21 @@ def test_spec_hash_is_stable_and_sensitive():
     assert spec_hash([1, 2]) != spec_hash([2, 1])
 
 
+def test_an_added_field_at_its_default_leaves_every_content_hash_as_before_it_existed():
+    from ncactl.store import pretrain_key, run_id, training_key
+
+    spec = RunSpec.model_validate({"pretrain": {"method": "explicit"}})
+    assert "explicit_task_weight" not in spec.hash_payload()["pretrain"]
+    assert "explicit_task_weight" in spec.model_dump()["pretrain"]
+    before = spec.model_dump(mode="json")
+    del before["pretrain"]["explicit_task_weight"]
+    assert spec.hash_payload() == before
+    weighted = RunSpec.model_validate({"pretrain": {"method": "explicit", "explicit_task_weight": 5.0}})
+    assert weighted.hash_payload()["pretrain"]["explicit_task_weight"] == 5.0
+    for key in (run_id, training_key, pretrain_key):
+        assert key(weighted, 0) != key(spec, 0), key.__name__
+
+
 def test_spec_hash_known_value():
     """Pinned: a change here silently invalidates every cached pre-training."""
     assert spec_hash({"a": 1}) == "015abd7f5cc57a2d"
