@@ -304,3 +304,17 @@ def test_pretrain_table_on_a_hand_built_store() -> None:
     assert table.loc["explicit", "final xi"] == pytest.approx(3.0)
     assert table.loc["explicit", "xi std"] == pytest.approx(2 ** 0.5)
     assert table.loc["implicit", "xi success %"] == 50.0 and table.loc["explicit", "xi success %"] == 100.0
+
+
+def test_job_hours_count_a_training_shared_by_two_experiments_once(tmp_path):
+    store = _store()
+    runs = store["summaries"].assign(wall_s=[3600.0, 1800.0, 7200.0, 360.0],
+                                     training_key=["a", "b", "shared", "d"])
+    copy = runs.iloc[[2]].assign(experiment="t3", variant="standard", seed=0)
+    store["summaries"] = pd.concat([runs, copy], ignore_index=True)
+    write_report(tmp_path / "report", **store)
+    table = pd.read_csv(tmp_path / "report" / "tables" / "runs.csv").set_index("experiment")
+    hours = table["job hours"].astype(float)
+    assert hours["t1"] == pytest.approx(3.6)  # 1 + 0.5 + 2 + 0.1
+    assert hours["t3"] == pytest.approx(0.0)  # its run is t1's training, copied
+    assert hours["all"] == pytest.approx(3.6)
