@@ -47,10 +47,12 @@ def _drop_added_defaults(model: Spec, payload: dict) -> dict:
         if name not in payload:
             continue
         value = getattr(model, name)
-        if isinstance(value, Spec):
+        extra = field.json_schema_extra
+        if isinstance(extra, dict) and extra.get("added"):
+            if value == field.get_default(call_default_factory=True):
+                del payload[name]
+        elif isinstance(value, Spec):
             _drop_added_defaults(value, payload[name])
-        elif field.json_schema_extra == ADDED and value == field.default:
-            del payload[name]
     return payload
 
 
@@ -116,6 +118,8 @@ class PretrainSpec(Spec):
             raise ValueError("fresh_per_batch must not exceed batch")
         if self.batch > self.pool_size:
             raise ValueError("batch must not exceed pool_size")
+        if self.explicit_task_weight > 0 and self.method != "explicit":
+            raise ValueError("explicit_task_weight applies to method explicit only")
         return self
 
 
@@ -312,7 +316,9 @@ def load_experiments(path: str | Path) -> Experiments:
 
 def spec_hash(payload: Any) -> str:
     """A stable content hash (hex, 16 chars) of JSON-serialisable data or a pydantic model."""
-    if isinstance(payload, BaseModel):
+    if isinstance(payload, Spec):
+        payload = payload.hash_payload()
+    elif isinstance(payload, BaseModel):
         payload = payload.model_dump(mode="json")
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]

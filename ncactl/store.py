@@ -380,7 +380,7 @@ def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
                      "seed": manifest["seed"], "status": manifest["status"],
                      "reason": manifest.get("reason", ""), "wall_s": manifest.get("wall_s"),
                      "git_commit": manifest.get("git_commit"), "run_id": manifest.get("run_id"),
-                     "training_key": manifest.get("training_key"), **manifest.get("summary", {})})
+                     "reused": bool(manifest.get("reused_from")), **manifest.get("summary", {})})
     return pd.DataFrame(rows), problems
 
 

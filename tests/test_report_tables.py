@@ -306,15 +306,20 @@ def test_pretrain_table_on_a_hand_built_store() -> None:
     assert table.loc["implicit", "xi success %"] == 50.0 and table.loc["explicit", "xi success %"] == 100.0
 
 
-def test_job_hours_count_a_training_shared_by_two_experiments_once(tmp_path):
+def test_job_hours_count_a_copied_run_only_where_it_ran(tmp_path):
     store = _store()
-    runs = store["summaries"].assign(wall_s=[3600.0, 1800.0, 7200.0, 360.0],
-                                     training_key=["a", "b", "shared", "d"])
-    copy = runs.iloc[[2]].assign(experiment="t3", variant="standard", seed=0)
-    store["summaries"] = pd.concat([runs, copy], ignore_index=True)
+    runs = store["summaries"].assign(wall_s=[3600.0, 1800.0, 7200.0, 360.0], reused=False)
+    copy = runs.iloc[[2]].assign(experiment="t3", variant="standard", seed=0, reused=True)
+    unknown = runs.iloc[[2]].assign(experiment="t5", variant="x", seed=0, wall_s=math.nan)
+    store["summaries"] = pd.concat([runs, copy, unknown], ignore_index=True)
+    store["experiments"] = {"t3": store["experiments"]["t3"], **store["experiments"],
+                            "t4": {"table": "IV", "title": "no runs", "variants": ["a"]},
+                            "t5": {"table": "V", "title": "unknown wall time", "variants": ["x"]}}
     write_report(tmp_path / "report", **store)
     table = pd.read_csv(tmp_path / "report" / "tables" / "runs.csv").set_index("experiment")
-    hours = table["job hours"].astype(float)
+    hours = pd.to_numeric(table["job hours"], errors="coerce")
     assert hours["t1"] == pytest.approx(3.6)  # 1 + 0.5 + 2 + 0.1
-    assert hours["t3"] == pytest.approx(0.0)  # its run is t1's training, copied
-    assert hours["all"] == pytest.approx(3.6)
+    assert hours["t3"] == pytest.approx(0.0)  # listed first, but its run is a copy of t1's
+    assert math.isnan(hours["t4"]) and math.isnan(hours["t5"])  # no runs; a run of unknown wall time
+    assert math.isnan(hours["all"])
+    assert table.loc["all", "done"] == 5 and table.loc["all", "variants"] == 2 + 2 + 1 + 1

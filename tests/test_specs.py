@@ -9,6 +9,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from ncactl.envs import ENV_INFO
 from ncactl.nca import io_cells, parameter_count
@@ -259,7 +260,7 @@ def test_spec_hash_is_stable_and_sensitive():
     spec = RunSpec()
     h = spec_hash(spec)
     assert len(h) == 16 and int(h, 16) >= 0
-    assert spec_hash(RunSpec()) == h == spec_hash(spec.model_dump(mode="json"))
+    assert spec_hash(RunSpec()) == h == spec_hash(spec.hash_payload())
     assert spec_hash({"a": 1, "b": {"c": 2, "d": 3}}) == spec_hash({"b": {"d": 3, "c": 2}, "a": 1})
     changed = [
         RunSpec.model_validate({"nca": {"fire_rate": 0.5000001}}),
@@ -286,6 +287,8 @@ def test_an_added_field_at_its_default_leaves_every_content_hash_as_before_it_ex
     assert weighted.hash_payload()["pretrain"]["explicit_task_weight"] == 5.0
     for key in (run_id, training_key, pretrain_key):
         assert key(weighted, 0) != key(spec, 0), key.__name__
+    with pytest.raises(ValidationError, match="explicit only"):
+        RunSpec.model_validate({"pretrain": {"method": "implicit", "explicit_task_weight": 1.0}})
 
 
 def test_spec_hash_known_value():

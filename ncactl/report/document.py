@@ -7,6 +7,7 @@ bootstrap seeds, sorted iteration).
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -115,7 +116,6 @@ def _label(name: str, info: Mapping) -> str:
 
 
 def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], tables_dir: Path) -> list[str]:
-    first_training = _first_of_each_training(summaries, list(experiments))
     rows = []
     for name, info in experiments.items():
         runs = summaries[summaries["experiment"] == name]
@@ -129,40 +129,37 @@ def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], table
                 "done": int((runs["status"] == "done").sum()),
                 "failed": int((runs["status"] == "failed").sum()),
                 "expected": "-" if expected is None else str(expected),
-                "job hours": _hours(summaries.loc[first_training & (summaries["experiment"] == name)]),
+                "job hours": _job_hours(runs),
             }
         )
-    rows.append({"experiment": "all", "table": "", "variants": "", "done": int((summaries["status"] == "done").sum()),
-                 "failed": int((summaries["status"] == "failed").sum()), "expected": "",
-                 "job hours": _hours(summaries.loc[first_training])})
+    listed = summaries[summaries["experiment"].isin(list(experiments))]
+    rows.append({"experiment": "all", "table": "", "variants": sum(r["variants"] for r in rows),
+                 "done": int((listed["status"] == "done").sum()), "failed": int((listed["status"] == "failed").sum()),
+                 "expected": "", "job hours": _job_hours(listed)})
     df = pd.DataFrame(rows, columns=["experiment", "table", "variants", "done", "failed", "expected", "job hours"])
     write_table(df, tables_dir, "runs", caption="Stored runs per experiment")
     return [
         "## Runs",
         "",
         "Stored runs per experiment (done: finished; failed: ended with an error or a "
-        "diverged model; expected: seeds x variants where the experiment states its seeds). "
-        "job hours: the summed wall time of the experiment's jobs, pre-training included, each "
-        "training counted once (a run copied from another experiment's identical training counts "
-        "under the first experiment listed that holds it); jobs shared the machine's cores, so this is not core time.",
+        "diverged model; expected: seeds x variants where the experiment states its seeds).",
+        "",
+        "job hours: the summed wall time of the jobs that ran under the experiment, pre-training "
+        "included. A run copied from an identical training of another experiment counts as a run "
+        "of both, but its hours count only where it ran. Jobs shared the machine's cores, so this "
+        "is wall time, not core time.",
         "",
         to_markdown(df),
     ]
 
 
-def _first_of_each_training(summaries: pd.DataFrame, order: list[str]) -> pd.Series:
-    """bool over rows: the first row of each training key in experiment ``order``; rows without a key."""
-    if "training_key" not in summaries:
-        return pd.Series(True, index=summaries.index)
-    rank = summaries["experiment"].map({name: i for i, name in enumerate(order)}).fillna(len(order))
-    keys = summaries["training_key"].loc[rank.sort_values(kind="stable").index]
-    return (keys.isna() | ~keys.duplicated()).reindex(summaries.index)
-
-
-def _hours(runs: pd.DataFrame) -> str:
-    if "wall_s" not in runs or (len(runs) and runs["wall_s"].isna().all()):
-        return "-"
-    return f"{runs['wall_s'].sum() / 3600:.1f}"
+def _job_hours(runs: pd.DataFrame) -> float:
+    """Summed wall time in hours of the runs that are not copies; NaN when none or any is unknown."""
+    if len(runs) == 0 or "wall_s" not in runs:
+        return math.nan
+    ran = runs[~runs["reused"].fillna(False).astype(bool)] if "reused" in runs else runs
+    wall = pd.to_numeric(ran["wall_s"], errors="coerce")
+    return math.nan if wall.isna().any() else float(wall.sum()) / 3600
 
 
 def _experiment_section(

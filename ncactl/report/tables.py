@@ -44,6 +44,7 @@ TABLE_COLUMNS = [
 
 # Display format per column (Markdown / LaTeX); CSV keeps full values.
 _FORMATS = {
+    "job hours": "{:.2f}",
     "final loss": "{:.4f}",
     "final xi": "{:.2f}",
     "xi std": "{:.2f}",
