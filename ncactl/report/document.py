@@ -118,24 +118,13 @@ def _label(name: str, info: Mapping) -> str:
 def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], tables_dir: Path) -> list[str]:
     rows = []
     for name, info in experiments.items():
-        runs = summaries[summaries["experiment"] == name]
         seeds = info.get("seeds")
         expected = int(seeds) * len(info.get("variants", [])) if seeds else None
-        rows.append(
-            {
-                "experiment": name,
-                "table": _label(name, info),
-                "variants": len(info.get("variants", [])),
-                "done": int((runs["status"] == "done").sum()),
-                "failed": int((runs["status"] == "failed").sum()),
-                "expected": "-" if expected is None else str(expected),
-                "job hours": _job_hours(runs),
-            }
-        )
-    listed = summaries[summaries["experiment"].isin(list(experiments))]
-    rows.append({"experiment": "all", "table": "", "variants": sum(r["variants"] for r in rows),
-                 "done": int((listed["status"] == "done").sum()), "failed": int((listed["status"] == "failed").sum()),
-                 "expected": "", "job hours": _job_hours(listed)})
+        rows.append({"experiment": name, "table": _label(name, info), "variants": len(info.get("variants", [])),
+                     "expected": "-" if expected is None else str(expected),
+                     **_run_counts(summaries[summaries["experiment"] == name])})
+    rows.append({"experiment": "all", "table": "", "variants": sum(r["variants"] for r in rows), "expected": "",
+                 **_run_counts(summaries[summaries["experiment"].isin(list(experiments))])})
     df = pd.DataFrame(rows, columns=["experiment", "table", "variants", "done", "failed", "expected", "job hours"])
     write_table(df, tables_dir, "runs", caption="Stored runs per experiment")
     return [
@@ -151,6 +140,12 @@ def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], table
         "",
         to_markdown(df),
     ]
+
+
+def _run_counts(runs: pd.DataFrame) -> dict:
+    """The runs table's done / failed / job hours cells for one experiment's runs (or all)."""
+    return {"done": int((runs["status"] == "done").sum()), "failed": int((runs["status"] == "failed").sum()),
+            "job hours": _job_hours(runs)}
 
 
 def _job_hours(runs: pd.DataFrame) -> float:
