@@ -27,7 +27,7 @@ $(STAMP): $(PY) pyproject.toml
 install: $(STAMP)
 
 test: $(STAMP)
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -q
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check ncactl tests benchmarks

@@ -192,7 +192,10 @@ class Store:
 
     def job_lock(self, spec: RunSpec, seed: int) -> filelock.FileLock:
         """A lock that keeps two processes from running the same job."""
-        return filelock.FileLock(self.locks / f"{self.scale}.{spec.experiment}.{spec.variant}.{seed}.lock")
+        return self._job_lock(spec.experiment, spec.variant, seed)
+
+    def _job_lock(self, experiment: str, variant: str, seed: int | str) -> filelock.FileLock:
+        return filelock.FileLock(self.locks / f"{self.scale}.{experiment}.{variant}.{seed}.lock")
 
     def commit_run(self, spec: RunSpec, seed: int, recorder: RunRecorder, *, status: str,
                    reason: str = "", started: float, model: bytes | None = None,
@@ -263,13 +266,33 @@ class Store:
         return sorted(p.parent for p in self.runs.glob("experiment=*/variant=*/seed=*/manifest.json"))
 
     def clean_partial(self) -> int:
-        """Remove temporary folders left by killed processes; return how many were removed."""
+        """Remove temporary folders left by killed processes (run folders of this scale and
+        pre-training cache entries); return how many were removed. A temporary whose job lock
+        another process holds is being written now and is left alone."""
+        leftovers = [(folder, self._run_lock_of(folder))
+                     for pattern in ("experiment=*/variant=*/.tmp-*", "experiment=*/variant=*/.trash-*")
+                     for folder in self.runs.glob(pattern)]
+        leftovers += [(folder, self.pretrain_lock(folder.name[len(".tmp-"):].rsplit("-", 1)[0]))
+                      for folder in self.cache.glob(".tmp-*")]
         removed = 0
-        for pattern in ("experiment=*/variant=*/.tmp-*", "experiment=*/variant=*/.trash-*"):
-            for leftover in self.runs.glob(pattern):
-                shutil.rmtree(leftover, ignore_errors=True)
+        for folder, lock in leftovers:
+            try:
+                lock.acquire(timeout=0)
+            except filelock.Timeout:
+                continue
+            try:
+                shutil.rmtree(folder, ignore_errors=True)
                 removed += 1
+            finally:
+                lock.release()
         return removed
+
+    def _run_lock_of(self, temporary: Path) -> filelock.FileLock:
+        """The job lock of a run folder's temporary ``.tmp-seed=<k>-<hex>`` / ``.trash-seed=<k>-<hex>``."""
+        experiment = temporary.parent.parent.name.removeprefix("experiment=")
+        variant = temporary.parent.name.removeprefix("variant=")
+        seed = temporary.name.split("seed=", 1)[1].rsplit("-", 1)[0]
+        return self._job_lock(experiment, variant, seed)
 
     # ------------------------------------------------------------------ pre-training cache
 

@@ -7,6 +7,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -179,3 +180,30 @@ def test_a_nan_lattice_is_replaced_and_counted_in_the_metrics(monkeypatch, make_
     assert result.nonfinite_replaced == 2
     assert records["train/nonfinite_lattices"] == 2.0
     assert all(torch.isfinite(v).all() for v in result.state.values())
+
+
+def test_clean_partial_removes_leftover_temporaries_but_not_those_another_process_is_writing(tmp_path: Path) -> None:
+    store = Store(tmp_path / "results")
+    store.ensure_writable()
+    variant = store.runs / "experiment=table3" / "variant=standard"
+    leftovers = [variant / ".tmp-seed=0-aaaa1111", variant / ".trash-seed=1-bbbb2222",
+                 store.cache / ".tmp-0123abcd-cccc3333"]
+    writing = [variant / ".tmp-seed=2-dddd4444", store.cache / ".tmp-4567ef01-eeee5555"]
+    for folder in leftovers + writing:
+        folder.mkdir(parents=True)
+        (folder / "weights.pt").write_bytes(b"partial")
+    held = [store.locks / "full.table3.standard.2.lock", store.locks / "pretrain.4567ef01.lock"]
+    holder = subprocess.Popen(  # another process holds the locks of the two it is writing
+        [sys.executable, "-c", "import sys, time, filelock\n"
+         "locks = [filelock.FileLock(p) for p in sys.argv[1:]]\n"
+         "[lock.acquire() for lock in locks]; print('held', flush=True); time.sleep(60)", *map(str, held)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert store.clean_partial() == len(leftovers)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not any(folder.exists() for folder in leftovers)
+    assert all(folder.exists() for folder in writing)
+    assert store.clean_partial() == len(writing)  # their writer is gone: now they are leftovers
