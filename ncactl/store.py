@@ -106,6 +106,17 @@ def write_parquet(frame: pd.DataFrame, path: Path, schema: pa.Schema | None = No
     os.replace(tmp, path)
 
 
+def temporary_sibling(final: Path, kind: str = "tmp") -> Path:
+    """A unique dot-prefixed sibling ``.<kind>-<final name>-<hex>`` of ``final`` to write it under
+    (or, with kind "trash", to move an old copy aside); dot names are ignored by pyarrow.dataset."""
+    return final.parent / f".{kind}-{final.name}-{uuid.uuid4().hex[:8]}"
+
+
+def final_of(temporary: Path) -> Path:
+    """The folder a :func:`temporary_sibling` stands for."""
+    return temporary.with_name(temporary.name.split("-", 1)[1].rsplit("-", 1)[0])
+
+
 def write_json(data: Any, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
@@ -203,7 +214,7 @@ class Store:
         """Write a complete run folder atomically and return its path."""
         final = self.run_dir(spec.experiment, spec.variant, seed)
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.parent / f".tmp-seed={seed}-{uuid.uuid4().hex[:8]}"
+        tmp = temporary_sibling(final)
         tmp.mkdir()
         write_json(spec.model_dump(mode="json"), tmp / "spec.json")
         write_parquet(recorder.metrics_frame(), tmp / "metrics.parquet", METRICS_SCHEMA)
@@ -221,7 +232,7 @@ class Store:
             "status": status, "reason": reason, "summary": summary or {},
         }
         write_json(manifest, tmp / "manifest.json")
-        self._replace(final, tmp, seed)
+        self._replace(final, tmp)
         return final
 
     def find_training(self, spec: RunSpec, seed: int) -> Path | None:
@@ -239,7 +250,7 @@ class Store:
         another experiment / variant): its data files, its own spec, a manifest naming the source."""
         final = self.run_dir(spec.experiment, spec.variant, seed)
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.parent / f".tmp-seed={seed}-{uuid.uuid4().hex[:8]}"
+        tmp = temporary_sibling(final)
         shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("spec.json", "manifest.json", ".*"))
         write_json(spec.model_dump(mode="json"), tmp / "spec.json")
         manifest = dict(self.manifest(source) or {})
@@ -248,13 +259,13 @@ class Store:
                         source_finished=manifest.get("finished"), started=started, finished=time.time(),
                         command=sys.argv, reused_by_commit=git_commit())  # wall_s stays the training's
         write_json(manifest, tmp / "manifest.json")
-        self._replace(final, tmp, seed)
+        self._replace(final, tmp)
         return final
 
-    def _replace(self, final: Path, tmp: Path, seed: int) -> None:
+    def _replace(self, final: Path, tmp: Path) -> None:
         """Move a complete temporary folder into place, replacing an older folder atomically."""
         if final.exists():
-            trash = final.parent / f".trash-seed={seed}-{uuid.uuid4().hex[:8]}"
+            trash = temporary_sibling(final, "trash")
             os.replace(final, trash)
             os.replace(tmp, final)
             shutil.rmtree(trash, ignore_errors=True)
@@ -269,13 +280,11 @@ class Store:
         """Remove temporary folders left by killed processes (run folders of this scale and
         pre-training cache entries); return how many were removed. A temporary whose job lock
         another process holds is being written now and is left alone."""
-        leftovers = [(folder, self._run_lock_of(folder))
-                     for pattern in ("experiment=*/variant=*/.tmp-*", "experiment=*/variant=*/.trash-*")
-                     for folder in self.runs.glob(pattern)]
-        leftovers += [(folder, self.pretrain_lock(folder.name[len(".tmp-"):].rsplit("-", 1)[0]))
-                      for folder in self.cache.glob(".tmp-*")]
+        leftovers = [*self.runs.glob("experiment=*/variant=*/.tmp-*"),
+                     *self.runs.glob("experiment=*/variant=*/.trash-*"), *self.cache.glob(".tmp-*")]
         removed = 0
-        for folder, lock in leftovers:
+        for folder in leftovers:
+            lock = self._writer_lock(final_of(folder))
             try:
                 lock.acquire(timeout=0)
             except filelock.Timeout:
@@ -287,12 +296,12 @@ class Store:
                 lock.release()
         return removed
 
-    def _run_lock_of(self, temporary: Path) -> filelock.FileLock:
-        """The job lock of a run folder's temporary ``.tmp-seed=<k>-<hex>`` / ``.trash-seed=<k>-<hex>``."""
-        experiment = temporary.parent.parent.name.removeprefix("experiment=")
-        variant = temporary.parent.name.removeprefix("variant=")
-        seed = temporary.name.split("seed=", 1)[1].rsplit("-", 1)[0]
-        return self._job_lock(experiment, variant, seed)
+    def _writer_lock(self, final: Path) -> filelock.FileLock:
+        """The lock that a writer of ``final`` (a run folder or a cache entry) holds while writing it."""
+        if final.parent == self.cache:
+            return self.pretrain_lock(final.name)
+        return self._job_lock(final.parent.parent.name.removeprefix("experiment="),
+                              final.parent.name.removeprefix("variant="), final.name.removeprefix("seed="))
 
     # ------------------------------------------------------------------ pre-training cache
 
@@ -305,7 +314,7 @@ class Store:
 
     def commit_pretrain(self, key: str, weights: bytes, metrics: pd.DataFrame, info: dict) -> Path:
         final = self.cache / key
-        tmp = self.cache / f".tmp-{key}-{uuid.uuid4().hex[:8]}"
+        tmp = temporary_sibling(final)
         tmp.mkdir(parents=True)
         (tmp / "weights.pt").write_bytes(weights)
         write_parquet(metrics, tmp / "metrics.parquet", METRICS_SCHEMA)
