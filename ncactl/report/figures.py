@@ -20,6 +20,7 @@ from ncactl.report.stats import bootstrap_band
 __all__ = [
     "lattice_channels",
     "pretrain_curves",
+    "budget_fraction",
     "validation_curves",
     "validation_points",
 ]
@@ -78,6 +79,20 @@ def _grid(points: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, list]:
     return wide.columns.to_numpy(dtype=float), wide.to_numpy(dtype=float), list(wide.index)
 
 
+def budget_fraction(steps: np.ndarray, budgets: Sequence[float]) -> np.ndarray:
+    """The mean panel's x for one variant: its steps, or step / last step when the variants' budgets differ.
+
+    DDQN counts optimisation steps (10500) and the ES generations (150); on one shared step axis
+    the ES curve would be squeezed against x = 0.
+
+    Args:
+        steps: (S,) this variant's validation steps, ascending; budgets: every variant's last step.
+    """
+    if len(set(budgets)) <= 1:
+        return steps
+    return steps / steps[-1]
+
+
 def validation_curves(
     evals: pd.DataFrame | None,
     experiment: str,
@@ -119,8 +134,9 @@ def validation_curves(
     for ax in top[1:]:
         ax.sharey(top[0])
     bottom = fig.add_subplot(grid[1, :])
-    for i, variant in enumerate(variants):
-        steps, curves, seeds = _grid(points[points["variant"] == variant])
+    grids = [_grid(points[points["variant"] == variant]) for variant in variants]
+    budgets = [steps[-1] for steps, _, _ in grids]
+    for i, (variant, (steps, curves, seeds)) in enumerate(zip(variants, grids, strict=True)):
         ax = top[i]
         for j, (run_seed, curve) in enumerate(zip(seeds, curves, strict=True)):
             ok = np.isfinite(curve)
@@ -131,11 +147,12 @@ def validation_curves(
         if len(seeds) <= 10:
             ax.legend(fontsize="x-small", ncol=2, loc="upper left")
         mean, low, high = bootstrap_band(curves, n_boot=n_boot, seed=seed)
-        bottom.plot(steps, mean, color=_colour(i), lw=2.0, label=f"{variant} (mean of {_runs(len(seeds))})")
-        bottom.fill_between(steps, low, high, color=_colour(i), alpha=0.2, lw=0)
+        x = budget_fraction(steps, budgets)
+        bottom.plot(x, mean, color=_colour(i), lw=2.0, label=f"{variant} (mean of {_runs(len(seeds))})")
+        bottom.fill_between(x, low, high, color=_colour(i), alpha=0.2, lw=0)
     _threshold_lines([*top, bottom], thresholds)
     bottom.set_title("mean over runs, shaded: 95% bootstrap interval over runs")
-    bottom.set_xlabel(xlabel)
+    bottom.set_xlabel(xlabel if len(set(budgets)) <= 1 else "fraction of the training budget")
     bottom.set_ylabel(ylabel)
     bottom.legend(fontsize="small", loc="upper left")
     fig.suptitle(title or f"{experiment}: validation score during training")
