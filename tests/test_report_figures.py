@@ -8,14 +8,13 @@ from ncactl.report.figures import budget_fraction, validation_curves
 
 def test_budget_fraction_keeps_steps_when_budgets_agree():
     steps = np.array([50.0, 100.0, 150.0])
-    assert np.array_equal(budget_fraction(steps, [150.0, 150.0]), steps)
+    assert np.array_equal(budget_fraction(steps, budgets_differ=False), steps)
 
 
 def test_budget_fraction_rescales_to_the_budget_when_budgets_differ():
     ddqn, es = np.array([50.0, 5250.0, 10500.0]), np.array([0.0, 75.0, 150.0])
-    budgets = [ddqn[-1], es[-1]]
-    assert np.allclose(budget_fraction(ddqn, budgets), [50 / 10500, 0.5, 1.0])
-    assert np.allclose(budget_fraction(es, budgets), [0.0, 0.5, 1.0])
+    assert np.allclose(budget_fraction(ddqn, budgets_differ=True), [50 / 10500, 0.5, 1.0])
+    assert np.allclose(budget_fraction(es, budgets_differ=True), [0.0, 0.5, 1.0])
 
 
 def test_validation_curves_draws_variants_with_different_budgets(tmp_path):

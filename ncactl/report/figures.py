@@ -18,9 +18,9 @@ from matplotlib.figure import Figure
 from ncactl.report.stats import bootstrap_band
 
 __all__ = [
+    "budget_fraction",
     "lattice_channels",
     "pretrain_curves",
-    "budget_fraction",
     "validation_curves",
     "validation_points",
 ]
@@ -79,18 +79,16 @@ def _grid(points: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, list]:
     return wide.columns.to_numpy(dtype=float), wide.to_numpy(dtype=float), list(wide.index)
 
 
-def budget_fraction(steps: np.ndarray, budgets: Sequence[float]) -> np.ndarray:
+def budget_fraction(steps: np.ndarray, budgets_differ: bool) -> np.ndarray:
     """The mean panel's x for one variant: its steps, or step / last step when the variants' budgets differ.
 
     DDQN counts optimisation steps (10500) and the ES generations (150); on one shared step axis
     the ES curve would be squeezed against x = 0.
 
     Args:
-        steps: (S,) this variant's validation steps, ascending; budgets: every variant's last step.
+        steps: (S,) this variant's validation steps, ascending; budgets_differ: the variants' last steps differ.
     """
-    if len(set(budgets)) <= 1:
-        return steps
-    return steps / steps[-1]
+    return steps / steps[-1] if budgets_differ else steps
 
 
 def validation_curves(
@@ -135,7 +133,7 @@ def validation_curves(
         ax.sharey(top[0])
     bottom = fig.add_subplot(grid[1, :])
     grids = [_grid(points[points["variant"] == variant]) for variant in variants]
-    budgets = [steps[-1] for steps, _, _ in grids]
+    budgets_differ = len({steps[-1] for steps, _, _ in grids}) > 1
     for i, (variant, (steps, curves, seeds)) in enumerate(zip(variants, grids, strict=True)):
         ax = top[i]
         for j, (run_seed, curve) in enumerate(zip(seeds, curves, strict=True)):
@@ -147,12 +145,12 @@ def validation_curves(
         if len(seeds) <= 10:
             ax.legend(fontsize="x-small", ncol=2, loc="upper left")
         mean, low, high = bootstrap_band(curves, n_boot=n_boot, seed=seed)
-        x = budget_fraction(steps, budgets)
+        x = budget_fraction(steps, budgets_differ)
         bottom.plot(x, mean, color=_colour(i), lw=2.0, label=f"{variant} (mean of {_runs(len(seeds))})")
         bottom.fill_between(x, low, high, color=_colour(i), alpha=0.2, lw=0)
     _threshold_lines([*top, bottom], thresholds)
     bottom.set_title("mean over runs, shaded: 95% bootstrap interval over runs")
-    bottom.set_xlabel(xlabel if len(set(budgets)) <= 1 else "fraction of the training budget")
+    bottom.set_xlabel("fraction of the training budget" if budgets_differ else xlabel)
     bottom.set_ylabel(ylabel)
     bottom.legend(fontsize="small", loc="upper left")
     fig.suptitle(title or f"{experiment}: validation score during training")
