@@ -6,6 +6,7 @@ Exit status: 0 success; 2 a usage or spec error (one message, no traceback); 1 a
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import warnings
@@ -66,7 +67,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
         specs = load_experiments(experiments)
         jobs = protocol.expand(specs, experiment_names, scale=scale, seeds=seeds, seed=seed, variants=variants)
         if stage == "pretrain":
-            jobs = [protocol.Job(j.spec.model_copy(update={"stage": "pretrain"}), j.seed, j.scale) for j in jobs]
+            jobs = [dataclasses.replace(job, cache_only=job.spec.stage == "train") for job in jobs]
         store = Store(results, scale)
         store.ensure_writable()
     except (SpecError, StoreError) as error:
@@ -118,8 +119,10 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
              no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
     """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
 
-    Weights are cached by a content hash, so `ncactl train` reuses them. Example:
-    `ncactl pretrain pretraining --seeds 2 --scale smoke`.
+    Weights are cached by a content hash, so `ncactl train` reuses them. For a train experiment
+    (e.g. lunarlander) only the cache is filled: its run folders are written by `ncactl train`.
+    Examples: `ncactl pretrain pretraining --seeds 2 --scale smoke`,
+    `ncactl pretrain lunarlander --variant es --seed 9`.
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,

@@ -29,13 +29,17 @@ from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suf
 
 @dataclass(frozen=True)
 class Job:
+    """One (experiment, variant, seed). ``cache_only``: pre-train into the cache and commit no run
+    folder (``ncactl pretrain`` of a train experiment, whose run folder belongs to ``ncactl train``)."""
     spec: RunSpec
     seed: int
     scale: str = FULL_SCALE
+    cache_only: bool = False
 
     @property
     def name(self) -> str:
-        return f"{self.spec.experiment}{scale_suffix(self.scale)}/{self.spec.variant}/seed={self.seed}"
+        name = f"{self.spec.experiment}{scale_suffix(self.scale)}/{self.spec.variant}/seed={self.seed}"
+        return f"{name} (pre-training)" if self.cache_only else name
 
 
 @dataclass
@@ -175,6 +179,21 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         return Outcome(job.name, "failed", reason, time.time() - started)
 
 
+def cache_pretraining(job: Job, store: Store, progress: records.Progress = records.no_progress) -> Outcome:
+    """Fill the pre-training cache for a job, committing no run folder; "skipped" when cached.
+
+    The cache is content-hashed and deterministic, so ``--force`` does not recompute it.
+    """
+    if store.cached_pretrain(pretrain_key(job.spec, job.seed)) is not None:
+        return Outcome(job.name, "skipped")
+    started = time.time()
+    try:
+        pretrained_state(job, store, RunRecorder(), progress)
+    except Exception as error:  # like ``execute``: a failure is reported, the other jobs go on
+        return Outcome(job.name, "failed", f"{type(error).__name__}: {error}", time.time() - started)
+    return Outcome(job.name, "done", wall_s=time.time() - started)
+
+
 def run_locked(job: Job, store_root: str, force: bool,
                progress: records.Progress = records.no_progress, reuse: bool | None = None) -> Outcome:
     """Run a job unless it is done or another process holds it (the unit every executor calls).
@@ -185,6 +204,8 @@ def run_locked(job: Job, store_root: str, force: bool,
     """
     torch.set_num_threads(1)
     store = Store(store_root, job.scale)
+    if job.cache_only:
+        return cache_pretraining(job, store, progress)
     lock = store.job_lock(job.spec, job.seed)
     try:
         lock.acquire(timeout=0)

@@ -103,6 +103,26 @@ def test_shared_pretraining_is_computed_once(tiny_file: Path, tmp_path: Path) ->
     assert sorted(p.name for p in store.cache.iterdir()) == cached
 
 
+def test_pretrain_of_a_train_experiment_fills_the_cache_and_writes_no_run_folder(tiny_file: Path, tmp_path: Path) -> None:
+    runner, results = CliRunner(), tmp_path / "r"
+    args = ["table5", "--experiments", str(tiny_file), "--results", str(results), "--seed", "0", "--no-mlflow", "--quiet"]
+    result = runner.invoke(app, ["pretrain", *args])
+    assert result.exit_code == 0, result.output
+    store = Store(results)
+    assert store.run_folders() == []
+    cached = sorted(p.name for p in store.cache.iterdir())
+    assert len(cached) == 1  # ddqn and es of table5 share one explicit pre-training
+    again = runner.invoke(app, ["pretrain", *args])
+    assert again.exit_code == 0 and "0 done" in again.output and "2 already done" in again.output
+    result = runner.invoke(app, ["train", *args])
+    assert result.exit_code == 0 and "2 done" in result.output, result.output
+    assert sorted(p.name for p in store.cache.iterdir()) == cached
+    summaries = [store.manifest(folder)["summary"] for folder in store.run_folders()]
+    assert sorted(s["control"] for s in summaries) == ["ddqn", "es"]
+    info = json.loads((store.cache / cached[0] / "info.json").read_text())
+    assert all(s["pretrain_xi"] == info["final_xi"] for s in summaries)
+
+
 def test_mlflow_mirror_has_one_run_per_job_with_metrics(tiny_file: Path, tmp_path: Path) -> None:
     store = Store(tmp_path / "results", "smoke")
     run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), store)
