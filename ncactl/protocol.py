@@ -16,6 +16,7 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -86,13 +87,8 @@ def _tensor_bytes(payload: dict) -> bytes:
     return buffer.getvalue()
 
 
-def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
-                     progress: records.Progress) -> tuple[dict, dict]:
-    """The job's pre-trained weights, computed once per content hash and cached in the store.
-
-    Returns:
-        (state dict of the NCA parameters, info with final_xi / succeeded / cache key).
-    """
+def ensure_pretrained(job: Job, store: Store, progress: records.Progress) -> Path:
+    """The cache folder of the job's pre-trained weights, computed once per content hash."""
     from ncactl.pretrain import pretrain
 
     key = pretrain_key(job.spec, job.seed)
@@ -105,6 +101,17 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,
                     "method": job.spec.pretrain.method}
             cached = store.commit_pretrain(key, _tensor_bytes(result.state), inner.metrics_frame(), info)
+    return cached
+
+
+def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
+                     progress: records.Progress) -> tuple[dict, dict]:
+    """The job's pre-trained weights from the cache (``ensure_pretrained``); its metrics go to ``recorder``.
+
+    Returns:
+        (state dict of the NCA parameters, info with final_xi / succeeded / cache key).
+    """
+    cached = ensure_pretrained(job, store, progress)
     info = json.loads((cached / "info.json").read_text())
     metrics = pq.read_table(cached / "metrics.parquet").to_pandas()
     recorder.metrics.extend(metrics.itertuples(index=False, name=None))
@@ -188,7 +195,7 @@ def cache_pretraining(job: Job, store: Store, progress: records.Progress = recor
         return Outcome(job.name, "skipped")
     started = time.time()
     try:
-        pretrained_state(job, store, RunRecorder(), progress)
+        ensure_pretrained(job, store, progress)
     except Exception as error:  # like ``execute``: a failure is reported, the other jobs go on
         return Outcome(job.name, "failed", f"{type(error).__name__}: {error}", time.time() - started)
     return Outcome(job.name, "done", wall_s=time.time() - started)
