@@ -55,6 +55,9 @@ variants:
   old: {nca: {pre_process: false, post_process: false}}
   new-no-pre-process: {nca: {pre_process: false, post_process: true}}
   new-no-post-process: {nca: {pre_process: true, post_process: false}}
+  # ours: the loop's control row, "what the loop can do" (not in the thesis): a 4-64-64-2 MLP (4,610 parameters
+  # on CartPole) in place of the NCA, trained by the same train_ddqn, replay, targets, epsilon and validation
+  mlp: {nca: {network: mlp}, pretrain: {method: none}}
   # pre-training methods (Tables III-IV)
   standard: {pretrain: {method: standard}}
   implicit: {pretrain: {method: implicit}}
@@ -88,7 +91,7 @@ experiments:
   table3:
     table: "III"
     title: standard vs implicit pre-training (new architecture, DDQN, CartPole)
-    variants: [standard, implicit]
+    variants: [standard, implicit, mlp]
     overrides: {control: ddqn}
   table4:
     table: "IV"

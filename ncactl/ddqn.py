@@ -17,6 +17,20 @@ One loop, read top to bottom. Per optimisation step:
    averaging (tau) of the target network after every step;
 3. validate every V steps: greedy, fresh resets, fresh lattices, up to max_steps.
 
+Which lattices act and learn is the option ``lattice_regime`` (ours; the thesis's listing is
+``acting``):
+
+- ``pool`` (CODE_VERSION 0.2.0): acting lattices live K steps and go back to the pool; the B*N
+  learning lattices, driven by unrelated replay observations, are written back too;
+- ``acting``: as ``pool``, but only the acting lattices are written back;
+- ``persistent``: each environment-pool slot keeps one lattice for its whole episode (a fresh one
+  after a reset), so acting sees a coherent history as validation does; each transition stores the
+  lattice that preceded its observation, learning evaluates ``Q(s, a, L_s)`` on it plus N-1 pool
+  configurations, and the pool holds the latest acting lattices.
+
+The network can also be the ``mlp`` control (``nca.network``): the same loop, replay, targets,
+epsilon and validation, with the lattice passed through untouched.
+
 Epsilon follows a linear schedule from ``eps_start`` to ``eps_end`` over ``eps_steps``
 optimisation steps (the thesis gives none; Variengien decays 0.999 per transition, which reaches
 0.05 after ~3000 transitions: about the same length).
@@ -36,7 +50,7 @@ from torch import Tensor
 from ncactl import records
 from ncactl.envs import EnvPool, env_info, scale_observation
 from ncactl.evaluate import run_episodes
-from ncactl.nca import NCA, LatticePool, bound_penalty, run_env_step, stack_params
+from ncactl.nca import NCA, LatticePool, bound_penalty, random_lattices, run_env_step, stack_params
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import RunSpec
@@ -118,47 +132,86 @@ def condition_gradients(parameters, spec) -> None:
             p.grad.div_(p.grad.norm() + 1e-8)
 
 
+def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[Tensor, Tensor]:
+    """The B*N lattices of a learning batch, rows transition-major (row b*N + i: transition b, lattice i).
+
+    Without stored lattices all B*N come from the pool (``fresh_lattices`` of them fresh). With the
+    persistent regime's ``stored`` [B, C, H, W], lattice 0 of each transition is the one that
+    preceded its observation and the other N-1 come from the pool.
+
+    Returns:
+        (pool indices of the pooled rows long [R], lattices [B*N, C, H, W]).
+    """
+    if stored is None:
+        return pool.sample(d.batch * d.lattices, d.fresh_lattices)
+    stored = torch.from_numpy(stored).unsqueeze(1)  # [B, 1, C, H, W]
+    pooled_rows = d.batch * (d.lattices - 1)
+    if pooled_rows == 0:
+        return torch.zeros(0, dtype=torch.long), stored.flatten(0, 1)
+    index, pooled = pool.sample(pooled_rows, min(d.fresh_lattices, pooled_rows))
+    pooled = pooled.view(d.batch, d.lattices - 1, *pooled.shape[1:])
+    return index, torch.cat([stored, pooled], dim=1).flatten(0, 1)
+
+
 def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                log: records.Log = records.no_log,
                progress: records.Progress = records.no_progress) -> ControlResult:
-    """Train a pre-trained NCA with Double DQN; return its weights and validation curve."""
+    """Train a pre-trained NCA (or the mlp control) with Double DQN; return its weights and validation curve."""
     d, info, started = spec.ddqn, env_info(spec.env.id), time.time()
     policy = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
     policy.params.load_state_dict(initial_state)
     target = copy.deepcopy(policy)
     optimiser = torch.optim.AdamW(policy.parameters(), lr=d.lr, weight_decay=d.weight_decay)
-    lattices = LatticePool(d.lattice_pool, spec.nca, torch_generator(seed, "lattice"))
+    persistent = d.lattice_regime == "persistent"
+    lattice_gen = torch_generator(seed, "lattice")
+    lattices = LatticePool(d.lattice_pool, spec.nca, lattice_gen)
+    # persistent regime: one lattice per environment-pool slot, living as long as its episode
+    slot_lattices = LatticePool(d.env_pool, spec.nca, lattice_gen) if persistent else None
     envs = EnvPool(spec.env.id, d.env_pool, spec.env.max_steps, numpy_rng(seed, "env"))
-    memory = ReplayMemory(info.obs_dim, d.early_memory, d.memory, d.early_fraction)
+    memory = ReplayMemory(info.obs_dim, d.early_memory, d.memory, d.early_fraction,
+                          policy.spec_shape() if persistent else None)
     explore, replay, eval_rng = numpy_rng(seed, "explore"), numpy_rng(seed, "replay"), numpy_rng(seed, "eval")
     fire, eval_gen = torch_generator(seed, "fire"), torch_generator(seed, "eval")
     result = ControlResult(state={}, best_state=copy.deepcopy(initial_state))
     best = -np.inf
 
-    def act(step: int) -> None:
+    def act(step: int) -> float:
+        """K epsilon-greedy steps from a pooled state; returns max |x| of the acting lattice."""
         slot, obs = envs.sample()
-        index, x = lattices.sample(1, 0)
-        x = x.unsqueeze(1)
-        eps = epsilon(step, d)
+        if persistent:
+            x = slot_lattices.lattices[slot].clone().view(1, 1, *policy.spec_shape())
+        else:
+            index, x = lattices.sample(1, 0)
+            x = x.unsqueeze(1)
+        eps, ended = epsilon(step, d), False
         for _ in range(d.env_steps):
-            scaled = scale_observation(spec.env.id, obs)
+            scaled, before = scale_observation(spec.env.id, obs), x
             with torch.no_grad():
                 x, q = run_env_step(policy.stacked(), x, torch.from_numpy(scaled).view(1, 1, -1), policy, fire)
             action = int(explore.integers(info.n_actions)) if explore.random() < eps else int(q[0, 0].argmax())
             next_obs, reward, terminated, truncated = envs.step(slot, action)
-            memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated)
+            memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
+                       before[0, 0].numpy() if persistent else None)
             if terminated or truncated:
+                ended = True
                 break
             obs = next_obs
+        if persistent:
+            # the slot's next episode starts on a fresh lattice; the pool keeps the acting lattice
+            follow = random_lattices(1, spec.nca, lattice_gen) if ended else x[:, 0]
+            slot_lattices.put_back(torch.tensor([slot]), follow)
+            index, _ = lattices.sample(1, 0)
         lattices.put_back(index, x[:, 0])
+        return float(x.detach().abs().max())
 
-    while len(memory) < d.batch:
+    while len(memory) < max(d.batch, d.learning_starts):
         act(0)
     for step in range(1, d.steps + 1):
-        act(step)
-        obs, action, reward, next_obs, done = (torch.from_numpy(a) for a in memory.sample(d.batch, replay))
-        n, rows = d.lattices, d.batch * d.lattices
-        index, x = lattices.sample(rows, d.fresh_lattices)
+        acting_absmax = act(step)
+        drawn = memory.sample_index(d.batch, replay)
+        obs, action, reward, next_obs, done = (torch.from_numpy(a) for a in memory.take(drawn))
+        n = d.lattices
+        index, x = learning_lattices(lattices, memory.lattice[drawn] if persistent else None, d)
         x = x.unsqueeze(1)
         after_s, q = run_env_step(policy.stacked(), x, obs.repeat_interleave(n, 0).unsqueeze(1), policy, fire)
         q_taken = q[:, 0].gather(1, action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
@@ -174,9 +227,12 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         condition_gradients(policy.parameters(), d)
         optimiser.step()
         polyak(target, policy, d.tau)
-        lattices.put_back(index, after_s[:, 0])
+        if d.lattice_regime == "pool":
+            lattices.put_back(index, after_s[:, 0])
         values = {records.TRAIN_TD_LOSS: float(td_loss.detach()), records.TRAIN_EPSILON: epsilon(step, d),
                   records.TRAIN_Q_MEAN: float(q_taken.detach().mean())}
+        if d.lattice_regime != "pool":
+            values[records.TRAIN_ACTING_ABSMAX] = acting_absmax
         if step % d.validate_every == 0 or step == d.steps:
             seeds, scores, lengths = validate(policy, policy.stacked(), spec, d.validate_episodes, eval_rng, eval_gen)
             score = float(scores.mean())

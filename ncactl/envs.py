@@ -33,6 +33,7 @@ from ncactl.specs import ENV_SHAPES
 
 CARTPOLE = "CartPole-v1"
 LUNARLANDER = "LunarLander-v3"
+BANDIT = "ContextualBandit-v0"
 DEFAULT_MAX_STEPS = 2000
 _SEED_BOUND = 2**32  # reset seeds are drawn in [0, 2**32)
 
@@ -94,7 +95,40 @@ ENV_INFO: dict[str, EnvInfo] = {
         success_high=200.0,
         score="return",
     ),
+    BANDIT: EnvInfo(
+        obs_dim=ENV_SHAPES[BANDIT][0],
+        n_actions=ENV_SHAPES[BANDIT][1],
+        max_steps=1,
+        obs_scale=_frozen([1.0, 1.0, 1.0, 1.0]),
+        success_low=0.5,
+        success_high=0.9,
+        score="return",
+    ),
 }
+
+
+class ContextualBandit(gym.Env):
+    """A one-step task that any working DDQN must learn: obs U[-1, 1]^4, reward 1 for action
+    ``int(obs[0] > 0)`` and 0 otherwise, then the episode terminates (so Q* = r, gamma drops out).
+
+    A test of the training loop, not of control: the greedy accuracy of a trained network
+    should approach 1 within a few hundred optimisation steps.
+    """
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._obs = self.np_random.uniform(-1.0, 1.0, 4).astype(np.float32)
+        return self._obs.copy(), {}
+
+    def step(self, action):
+        reward = float(int(action) == int(self._obs[0] > 0))
+        return self._obs.copy(), reward, True, False, {}
+
+
+gym.register(id=BANDIT, entry_point=ContextualBandit)
 
 
 def env_info(env_id: str) -> EnvInfo:

@@ -82,8 +82,20 @@ def core_widths(spec: NCASpec, n_slots: int) -> tuple[int, int]:
     return best
 
 
-def parameter_count(spec: NCASpec, n_slots: int) -> int:
-    """Number of trainable parameters of an NCA with ``n_slots`` observation slots."""
+def mlp_shapes(spec: NCASpec, n_obs: int, n_actions: int) -> dict[str, tuple]:
+    """Shapes of the MLP control: observation -> mlp_width -> mlp_width -> actions (weights [O, I])."""
+    width = spec.mlp_width
+    return {"mlp_w1": (width, n_obs), "mlp_b1": (width,), "mlp_w2": (width, width), "mlp_b2": (width,),
+            "mlp_w3": (n_actions, width), "mlp_b3": (n_actions,)}
+
+
+def parameter_count(spec: NCASpec, n_slots: int, n_actions: int = 2) -> int:
+    """Number of trainable parameters of the network with ``n_slots`` observation slots.
+
+    ``n_actions`` matters only for the mlp network (the NCA reads actions off cells, not weights).
+    """
+    if spec.network == "mlp":
+        return _count(mlp_shapes(spec, n_slots, n_actions))
     return _count(_layer_shapes(spec, n_slots, *core_widths(spec, n_slots)))
 
 
@@ -130,6 +142,16 @@ def init_params(spec: NCASpec, n_slots: int, generator: torch.Generator) -> Para
     return params
 
 
+def init_mlp_params(spec: NCASpec, n_obs: int, n_actions: int, generator: torch.Generator) -> Params:
+    """Fresh MLP control parameters: weights and biases U(+-1/sqrt(fan_in)) (torch's Linear default)."""
+    shapes = mlp_shapes(spec, n_obs, n_actions)
+    params = {}
+    for name, shape in shapes.items():
+        fan_in = shapes[name.replace("_b", "_w")][1]
+        params[name] = (torch.rand(shape, generator=generator) * 2 - 1) / math.sqrt(fan_in)
+    return params
+
+
 def _sobel_bank(channels: int) -> Tensor:
     """Fixed identity, Sobel-x, Sobel-y and Laplacian filters per channel: [4C, 1, 3, 3]."""
     identity = torch.zeros(3, 3)
@@ -145,6 +167,10 @@ class NCA(nn.Module):
 
     The forward computation lives in :func:`run_env_step` / :func:`run_steps`; this module only
     owns the parameters (``stacked()`` gives them with a population dimension of 1).
+
+    With ``spec.network == "mlp"`` the same object holds the MLP control instead: it still has a
+    lattice shape (so pools, replay and validation run unchanged), but :func:`run_env_step`
+    passes the lattice through untouched and reads Q from the MLP of the observation.
     """
 
     def __init__(self, spec: NCASpec, n_obs: int, n_actions: int, generator: torch.Generator):
@@ -155,8 +181,9 @@ class NCA(nn.Module):
         inputs, outputs = io_cells(spec, n_obs, n_actions)
         self.register_buffer("input_cells", inputs, persistent=False)
         self.register_buffer("output_cells", outputs, persistent=False)
-        self.params = nn.ParameterDict(
-            {k: nn.Parameter(v) for k, v in init_params(spec, n_obs, generator).items()})
+        fresh = (init_mlp_params(spec, n_obs, n_actions, generator) if spec.network == "mlp"
+                 else init_params(spec, n_obs, generator))
+        self.params = nn.ParameterDict({k: nn.Parameter(v) for k, v in fresh.items()})
 
     def stacked(self) -> Params:
         """Parameters with a leading population dimension of 1 (gradients flow through)."""
@@ -339,6 +366,8 @@ def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
     Returns:
         (lattices [B, P, C, H, W], Q-values / action scores [B, P, n_actions]).
     """
+    if nca.spec.network == "mlp":
+        return x, mlp_q_values(params, obs)
     repeat = nca.spec.input_repeat
     values = obs.repeat(1, 1, repeat)
     slots = torch.arange(nca.n_obs).repeat(repeat)
@@ -346,6 +375,23 @@ def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
     x = run_steps(params, x, values, positions, slots, nca.spec, nca.spec.steps, generator,
                   update_noise=update_noise)
     return x, read_outputs(x, nca.output_cells) * nca.spec.q_scale
+
+
+def mlp_q_values(params: Params, obs: Tensor) -> Tensor:
+    """Q-values of the MLP control for every population member.
+
+    Args:
+        params: mlp_* tensors with a population dimension, weights [P, O, I], biases [P, O];
+        obs: [B, P, n_obs] scaled observations.
+    Returns:
+        [B, P, n_actions].
+    """
+    h = obs
+    for layer in (1, 2, 3):
+        h = torch.einsum("bpi,poi->bpo", h, params[f"mlp_w{layer}"]) + params[f"mlp_b{layer}"]
+        if layer < 3:
+            h = F.relu(h)
+    return h
 
 
 def bound_penalty(x: Tensor, spec: NCASpec) -> Tensor:

@@ -109,8 +109,13 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
     """The job's pre-trained weights from the cache (``ensure_pretrained``); its metrics go to ``recorder``.
 
     Returns:
-        (state dict of the NCA parameters, info with final_xi / succeeded / cache key).
+        (state dict of the NCA parameters, info with final_xi / succeeded / cache key). Method
+        ``none``: the fresh network of the run's ``init`` stream and an empty info; nothing cached.
     """
+    if job.spec.pretrain.method == "none":
+        from ncactl.pretrain import build_nca
+
+        return {k: v.detach().clone() for k, v in build_nca(job.spec, job.seed).params.items()}, {}
     cached = ensure_pretrained(job, store, progress)
     info = json.loads((cached / "info.json").read_text())
     metrics = pq.read_table(cached / "metrics.parquet").to_pandas()
@@ -174,7 +179,8 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
                 recorder.add_eval("validation", step, episode, env_seed, score, length)
             summary = run_summary(spec, result.curve_steps, result.curve_scores, info)
             model.update(state=result.state, best_state=result.best_state)
-            recorder.tables["lattice"] = final_lattice(spec, job.seed, result.best_state)
+            if spec.nca.network == "nca":  # the mlp control has no lattice to show
+                recorder.tables["lattice"] = final_lattice(spec, job.seed, result.best_state)
         store.commit_run(spec, job.seed, recorder, status="done", started=started,
                          model=_tensor_bytes(model), summary=summary)
         return Outcome(job.name, "done", wall_s=time.time() - started)
@@ -191,7 +197,7 @@ def cache_pretraining(job: Job, store: Store, progress: records.Progress = recor
 
     The cache is content-hashed and deterministic, so ``--force`` does not recompute it.
     """
-    if store.cached_pretrain(pretrain_key(job.spec, job.seed)) is not None:
+    if job.spec.pretrain.method == "none" or store.cached_pretrain(pretrain_key(job.spec, job.seed)) is not None:
         return Outcome(job.name, "skipped")
     started = time.time()
     try:

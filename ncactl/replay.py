@@ -11,11 +11,18 @@ import numpy as np
 
 
 class ReplayMemory:
-    """Transitions (obs, action, reward, next_obs, done) as preallocated numpy arrays."""
+    """Transitions (obs, action, reward, next_obs, done) as preallocated numpy arrays.
 
-    def __init__(self, obs_dim: int, early_size: int, main_size: int, early_fraction: float):
+    With ``lattice_shape`` (C, H, W) every transition also keeps the lattice that preceded its
+    observation (the persistent lattice regime, METHOD.md section 4), allocated up to the capacity
+    actually used.
+    """
+
+    def __init__(self, obs_dim: int, early_size: int, main_size: int, early_fraction: float,
+                 lattice_shape: tuple[int, int, int] | None = None):
         self.early_size, self.main_size, self.early_fraction = early_size, main_size, early_fraction
         capacity = early_size + main_size
+        self.lattice = np.zeros((capacity, *lattice_shape), np.float32) if lattice_shape else None
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros(capacity, np.int64)
@@ -28,8 +35,12 @@ class ReplayMemory:
     def __len__(self) -> int:
         return self.n_early + self.n_main
 
-    def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, done: bool) -> None:
-        """Store one transition; ``done`` means terminated (no bootstrap), not truncated."""
+    def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, done: bool,
+            lattice: np.ndarray | None = None) -> None:
+        """Store one transition; ``done`` means terminated (no bootstrap), not truncated.
+
+        ``lattice`` [C, H, W]: the lattice before ``obs`` was processed (memories with a lattice_shape).
+        """
         if self.n_early < self.early_size:
             slot = self.n_early
             self.n_early += 1
@@ -39,6 +50,8 @@ class ReplayMemory:
             self.n_main = min(self.n_main + 1, self.main_size)
         self.obs[slot], self.action[slot], self.reward[slot] = obs, action, reward
         self.next_obs[slot], self.done[slot] = next_obs, float(done)
+        if self.lattice is not None:
+            self.lattice[slot] = lattice
 
     def sample_index(self, batch: int, rng: np.random.Generator) -> np.ndarray:
         """Indices [batch] of a batch: the early share first, then the main share."""
@@ -53,5 +66,8 @@ class ReplayMemory:
 
     def sample(self, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
         """(obs [B, D], action [B], reward [B], next_obs [B, D], done [B])."""
-        i = self.sample_index(batch, rng)
+        return self.take(self.sample_index(batch, rng))
+
+    def take(self, i: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The transitions at indices ``i`` [B]: (obs [B, D], action [B], reward [B], next_obs [B, D], done [B])."""
         return self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.done[i]

@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from ncactl.layout import io_layout
 
-ENV_SHAPES = {"CartPole-v1": (4, 2), "LunarLander-v3": (8, 4)}
+ENV_SHAPES = {"CartPole-v1": (4, 2), "LunarLander-v3": (8, 4), "ContextualBandit-v0": (4, 2)}
 """(observations, actions) per environment, for validating the lattice layout."""
 
 
@@ -57,12 +57,19 @@ def _drop_added_defaults(model: Spec, payload: dict) -> dict:
 
 
 class EnvSpec(Spec):
-    id: Literal["CartPole-v1", "LunarLander-v3"] = Field(
-        "CartPole-v1", description="gymnasium environment id")
+    id: Literal["CartPole-v1", "LunarLander-v3", "ContextualBandit-v0"] = Field(
+        "CartPole-v1", description="gymnasium environment id (ContextualBandit-v0: ncactl's one-step sanity "
+                                   "task, reward 1 for action [obs_0 > 0])")
     max_steps: int = Field(2000, ge=1, description="episode step cap (the paper: 2000)")
 
 
 class NCASpec(Spec):
+    network: Literal["nca", "mlp"] = Field(
+        "nca", json_schema_extra=ADDED,
+        description="the Q-network / controller: the NCA, or an MLP control (ours: observation -> mlp_width -> "
+                    "mlp_width -> actions, ReLU, no lattice) that shows what the training loop can do")
+    mlp_width: int = Field(64, ge=1, json_schema_extra=ADDED,
+                           description="hidden width of both layers of the mlp network")
     height: int = Field(8, ge=3, le=1024, description="lattice rows H")
     width: int = Field(8, ge=3, le=1024, description="lattice columns W")
     channels: int = Field(12, ge=3, le=1024, description="channels C; the last one is the output channel")
@@ -89,7 +96,8 @@ class NCASpec(Spec):
 
 
 class PretrainSpec(Spec):
-    method: Literal["standard", "implicit", "explicit"] = Field("implicit", description="METHOD.md section 3")
+    method: Literal["none", "standard", "implicit", "explicit"] = Field(
+        "implicit", description="METHOD.md section 3; none: no pre-training (a fresh network, e.g. the mlp control)")
     steps: int = Field(1000, ge=0, description="pre-training optimisation steps")
     batch: int = Field(32, ge=1, description="lattices per step")
     pool_size: int = Field(256, ge=1, description="lattice pool size P")
@@ -137,6 +145,17 @@ class DDQNSpec(Spec):
     next_lattice: Literal["same", "after"] = Field(
         "same", description="lattices that evaluate s' in eq. 8: same (METHOD.md, the paper's listing: the L_i "
                             "that evaluated s) or after (the L_i after processing s: the recurrent Bellman backup)")
+    lattice_regime: Literal["pool", "acting", "persistent"] = Field(
+        "pool", json_schema_extra=ADDED,
+        description="which lattices act and learn (ours; METHOD.md section 4): pool = acting and learning lattices "
+                    "are drawn from and written back to the pool (CODE_VERSION 0.2.0); acting = only the acting "
+                    "lattices are written back (the thesis's listing); persistent = each environment-pool slot "
+                    "keeps one lattice through its episode, stored with every transition, and learning evaluates "
+                    "Q(s, a, L_s) on that lattice plus lattices - 1 pool configurations (the pool holds acting lattices)")
+    learning_starts: int = Field(
+        0, ge=0, json_schema_extra=ADDED,
+        description="transitions collected (at epsilon eps_start) before the first optimisation step; "
+                    "at least batch (0: batch, CODE_VERSION 0.2.0)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
@@ -192,6 +211,12 @@ class RunSpec(Spec):
     es: ESSpec = ESSpec()
 
     @model_validator(mode="after")
+    def _mlp_is_not_pretrained(self) -> "RunSpec":
+        if self.nca.network == "mlp" and self.pretrain.method != "none":
+            raise ValueError("pretrain.method: the mlp network has no lattice to pre-train; use none")
+        return self
+
+    @model_validator(mode="after")
     def _cells_fit(self) -> "RunSpec":
         obs, actions = ENV_SHAPES[self.env.id]
         try:
@@ -202,7 +227,9 @@ class RunSpec(Spec):
 
     @property
     def arch(self) -> str:
-        """The architecture label of Tables I-II."""
+        """The architecture label of Tables I-II (``mlp`` for the MLP control)."""
+        if self.nca.network == "mlp":
+            return "mlp"
         pre, post = self.nca.pre_process, self.nca.post_process
         return {(True, True): "new", (False, False): "old",
                 (False, True): "new-no-pre-process", (True, False): "new-no-post-process"}[(pre, post)]

@@ -14,7 +14,10 @@ from pydantic import ValidationError
 from ncactl.envs import ENV_INFO
 from ncactl.nca import io_cells, parameter_count
 from ncactl.specs import (
+    DDQNSpec,
     Experiments,
+    NCASpec,
+    PretrainSpec,
     RunSpec,
     SpecError,
     deep_merge,
@@ -89,7 +92,8 @@ def test_experiments_file_loads_and_every_job_resolves(tmp_path):
                 io_cells(spec.nca, info.obs_dim, info.n_actions)
                 assert spec.ddqn.batch * spec.ddqn.lattices <= spec.ddqn.lattice_pool
                 assert spec.ddqn.fresh_lattices <= spec.ddqn.batch * spec.ddqn.lattices
-                counts.append(parameter_count(spec.nca, info.obs_dim))
+                if spec.arch != "mlp":  # the mlp is the loop's control row, not a compared architecture
+                    counts.append(parameter_count(spec.nca, info.obs_dim))
             assert max(counts) <= 1.15 * min(counts), (name, scale, counts)  # variants compare fairly
 
 
@@ -281,7 +285,10 @@ def test_an_added_field_at_its_default_leaves_every_content_hash_as_before_it_ex
     assert "explicit_task_weight" not in spec.hash_payload()["pretrain"]
     assert "explicit_task_weight" in spec.model_dump()["pretrain"]
     before = spec.model_dump(mode="json")
-    del before["pretrain"]["explicit_task_weight"]
+    for section, model in (("nca", NCASpec), ("pretrain", PretrainSpec), ("ddqn", DDQNSpec)):
+        for name, field in model.model_fields.items():  # every field added since runs were stored
+            if isinstance(field.json_schema_extra, dict) and field.json_schema_extra.get("added"):
+                del before[section][name]
     assert spec.hash_payload() == before
     weighted = RunSpec.model_validate({"pretrain": {"method": "explicit", "explicit_task_weight": 5.0}})
     assert weighted.hash_payload()["pretrain"]["explicit_task_weight"] == 5.0
