@@ -12,7 +12,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from ncactl.report import write_report
-from ncactl.specs import Experiments, SpecError
+from ncactl.specs import Experiments, SpecError, spec_differences
 from ncactl.store import FULL_SCALE, Store, collect, run_id, summaries
 
 
@@ -28,7 +28,27 @@ def _experiment_table(experiments: Experiments, scale: str) -> dict[str, dict]:
                               "control": spec.control if spec.stage == "train" else "none", "env": spec.env.id}
         table[name] = {"table": entry.table, "title": entry.title, "variants": list(entry.variants),
                        "specs": specs, "seeds": seeds}
+        if entry.baselines:
+            table[name]["settings"] = _settings(experiments, name, scale)
     return table
+
+
+def _settings(experiments: Experiments, name: str, scale: str) -> dict[str, dict[str, str]]:
+    """Variant -> {baseline, setting, value} of a sensitivity experiment (its rows, described)."""
+    entry = experiments.entry(name)
+    bases = {experiments.resolve(name, b, scale).arch: experiments.resolve(name, b, scale) for b in entry.baselines}
+    rows = {}
+    for variant in entry.variants:
+        spec = experiments.resolve(name, variant, scale)
+        base = bases.get(spec.arch)
+        if base is None:
+            rows[variant] = {"baseline": "-", "setting": "-", "value": "-"}
+            continue
+        changed = spec_differences(base, spec)
+        rows[variant] = {"baseline": base.variant,
+                         "setting": ", ".join(changed) or "(baseline)",
+                         "value": ", ".join(str(v) for v in changed.values()) or "-"}
+    return rows
 
 
 def _lattices(store: Store, frame: pd.DataFrame) -> pd.DataFrame | None:

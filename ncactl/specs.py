@@ -240,6 +240,17 @@ class ExperimentEntry(Spec):
     title: str = Field("", description="one-line description")
     variants: list[str] = Field(min_length=1, description="names from the top-level variants")
     overrides: dict[str, Any] = Field(default_factory=dict, description="differences from defaults")
+    baselines: list[str] = Field(
+        default_factory=list,
+        description="a sensitivity experiment: its reference variants; every other variant is reported as the "
+                    "settings in which it differs from the baseline of the same architecture")
+
+    @model_validator(mode="after")
+    def _baselines_are_variants(self) -> "ExperimentEntry":
+        unknown = [b for b in self.baselines if b not in self.variants]
+        if unknown:
+            raise ValueError(f"baselines {unknown} are not among the experiment's variants")
+        return self
 
 
 class ExperimentsFile(Spec):
@@ -349,6 +360,13 @@ def spec_hash(payload: Any) -> str:
         payload = payload.model_dump(mode="json")
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def spec_differences(base: RunSpec, other: RunSpec) -> dict[str, Any]:
+    """The settings (dotted names) in which ``other`` differs from ``base``, with ``other``'s values."""
+    a, b = flatten(base), flatten(other)
+    return {key: value for key, value in b.items()
+            if key not in ("experiment", "variant") and a.get(key) != value}
 
 
 def flatten(spec: BaseModel | dict, prefix: str = "") -> dict[str, Any]:

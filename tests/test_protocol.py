@@ -325,3 +325,32 @@ def test_reach_command_stores_one_row_per_setting(tiny_file: Path, tmp_path: Pat
     rows = pd.read_parquet(folder / "reach.parquet")
     assert list(rows["weights"]) == ["final", "best"]
     assert rows["r2_max"].between(0, 1).all()
+
+
+def test_the_mlp_control_and_a_sensitivity_experiment_run_and_report(tiny_file: Path, tmp_path: Path) -> None:
+    """The mlp row trains without pre-training (no cache entry, no lattice table); a sensitivity
+    experiment's report says which setting each row changes from its baseline."""
+    mlp = {"nca": {"network": "mlp"}, "pretrain": {"method": "none"}}
+    spec_file = deep_merge(TINY_FILE, {
+        "variants": {"mlp": mlp, "mlp-gamma": deep_merge(mlp, {"ddqn": {"gamma": 0.5}}),
+                     "implicit-batch": {"pretrain": {"method": "implicit"}, "ddqn": {"batch": 6}}},
+        "experiments": {"sens": {"table": "ours", "variants": ["mlp", "mlp-gamma", "implicit", "implicit-batch"],
+                                 "baselines": ["mlp", "implicit"], "overrides": {"control": "ddqn"}}}})
+    tiny_file.write_text(yaml.safe_dump(spec_file))
+    results = tmp_path / "results"
+    store = Store(results, "smoke")
+    summary = run_jobs(expand(load_experiments(tiny_file), ["sens"], scale="smoke"), store)
+    assert summary.count("done") == 4 and not summary.failed
+    mlp_run = store.run_dir("sens", "mlp", 0)
+    assert read_run(mlp_run)["manifest"]["summary"]["arch"] == "mlp"
+    assert not (mlp_run / "lattice.parquet").exists()
+    assert len(list((results / "cache" / "pretrain").iterdir())) == 1  # implicit's, shared by both its rows
+    result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
+                                      "--scale", "smoke", "--no-sync-mlflow"])
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(results / "scales" / "smoke" / "report" / "tables" / "table_sens.csv")
+    rows = table.set_index("variant")
+    assert rows.loc["mlp-gamma", "setting"] == "ddqn.gamma" and float(rows.loc["mlp-gamma", "value"]) == 0.5
+    assert rows.loc["implicit-batch", "baseline"] == "implicit" and rows.loc["implicit-batch", "setting"] == "ddqn.batch"
+    assert rows.loc["mlp", "setting"] == "(baseline)"
+    assert not any(c.startswith("paper") for c in table.columns)

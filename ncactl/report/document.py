@@ -196,6 +196,11 @@ def _experiment_section(
         n_boot=n_boot,
         seed=seed,
     )
+    settings = info.get("settings")
+    if settings:  # a sensitivity experiment: each row says what it changes; the thesis has no such rows
+        table = table[[c for c in table.columns if not c.startswith("paper ")]]
+        for position, column in enumerate(("baseline", "setting", "value"), start=1):
+            table.insert(position, column, [settings.get(v, {}).get(column, "-") for v in table["variant"]])
     slug = _slug(name)
     n_done = int((runs["status"] == "done").sum())
     n_failed = int((runs["status"] == "failed").sum())
@@ -279,7 +284,8 @@ def _paper_notes(runs: pd.DataFrame, variants: Sequence[str]) -> list[str]:
     for variant in variants:
         vr = runs[runs["variant"] == variant]
         if len(vr):
-            note = paper_note(str(vr.iloc[0]["env"]), str(vr.iloc[0]["control"]))
+            arch = str(vr.iloc[0]["arch"]) if "arch" in vr else ""
+            note = paper_note(str(vr.iloc[0]["env"]), str(vr.iloc[0]["control"]), arch)
             if note:
                 notes.append(f"- `{variant}`: {note}.")
     return notes + [""] if notes else []

@@ -89,6 +89,13 @@ def paper_row(arch: str, pretrain: str, control: str, env: str) -> dict | None:
     return None if row is None else dict(row)
 
 
-def paper_note(env: str, control: str) -> str | None:
-    """The thesis's qualitative statement where it gave no numbers (LunarLander), else None."""
+MLP_NOTE: Final = ("ours, not the thesis's: a 4-64-64-2 MLP control trained by the same DDQN loop, "
+                   "replay, targets and validation as the NCA, showing what the loop itself can do")
+
+
+def paper_note(env: str, control: str, arch: str = "") -> str | None:
+    """The thesis's qualitative statement where it gave no numbers (LunarLander), ours for the mlp
+    control row (not the thesis's), else None."""
+    if arch == "mlp":
+        return MLP_NOTE
     return LUNARLANDER_NOTES.get(control) if env == LUNARLANDER else None
