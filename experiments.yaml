@@ -19,7 +19,7 @@ defaults:
     steps: 24                    # ours: feasibility.md: N=24 learned best of 10/16/24 (~0.5 cells per step at rate 0.5)
     bound: 5.0                   # Variengien: overflow beyond +-5
     bound_weight: 100.0          # Variengien: weight 100
-    q_scale: 10.0                # ours: Q = 10 x last channel keeps Q (<= 20 at gamma 0.95) inside the bound
+    q_scale: 50.0                # ours: Q = 50 x last channel keeps Q (<= 100 at gamma 0.99) at <= 2 in the channel, inside the bound 5
   pretrain:
     steps: 3000                  # ours: implicit task loss 0.046 after 1000 steps, 0.002 after 3000 (measured, seed 0)
     batch: 32
@@ -34,8 +34,8 @@ defaults:
     env_steps: 2                 # paper and Variengien: K = 2
     early_memory: 1000           # paper: first 1000 transitions
     early_fraction: 0.25         # ours: share of each batch from the early memory
-    gamma: 0.95                  # Variengien
-    batch: 32
+    gamma: 0.99                  # ours (the thesis is silent): mlp control, 3 seeds, 3500 steps: curve mean 273 vs 228 at 0.95 (batch 32), 533 vs 273 with batch 128; at 0.95 Q saturates at 20 and the action gap is 2-3% of Q (learning-audit)
+    batch: 128                   # ours: mlp control, 3 seeds, gamma 0.99: curve mean 533 (batch 128) vs 273 (32) vs 423 (256); costs the NCA ~2.7x per step
     lattices: 2                  # ours: lattice configurations per transition (folded into the batch)
     eps_steps: 1500              # ours: linear 1 -> 0.05 over 1500 steps
     validate_every: 50
@@ -57,10 +57,10 @@ variants:
   new-no-post-process: {nca: {pre_process: true, post_process: false}}
   # ours: the loop's control row, "what the loop can do" (not in the thesis): a 4-64-64-2 MLP (4,610 parameters
   # on CartPole) in place of the NCA, trained by the same train_ddqn, replay, targets, epsilon and validation
-  mlp: {nca: {network: mlp}, pretrain: {method: none}}
+  mlp: &mlp {nca: {network: mlp}, pretrain: {method: none}}
   # pre-training methods (Tables III-IV)
   standard: {pretrain: {method: standard}}
-  implicit: {pretrain: {method: implicit}}
+  implicit: &implicit {pretrain: {method: implicit}}
   explicit: {pretrain: {method: explicit}}
   # control training (Table V, LunarLander)
   ddqn: {control: ddqn}
@@ -71,6 +71,25 @@ variants:
     # with 2 / 4 / 8 episodes, population mean 39 / 59 / 78; the best individual of the 2-episode run flipped the
     # sign of its response to the pole angle from one fresh lattice to the next, and 2 episodes could not see it.
     es: &es_fitness {episodes: 4}
+
+  # the sensitivity experiment (ours): each variant changes one open setting of the loop from the defaults,
+  # on the mlp control or on the new architecture after implicit pre-training
+  mlp-gamma0.95: {<<: *mlp, ddqn: {gamma: 0.95}}
+  mlp-gamma0.995: {<<: *mlp, ddqn: {gamma: 0.995}}
+  mlp-batch32: {<<: *mlp, ddqn: {batch: 32}}
+  mlp-batch256: {<<: *mlp, ddqn: {batch: 256, lattice_pool: 1024}}   # the pool must hold batch x lattices
+  mlp-tau0.01: {<<: *mlp, ddqn: {tau: 0.01}}            # tau is paper-fixed (0.1): here only as a measured sensitivity
+  mlp-learning-starts1000: {<<: *mlp, ddqn: {learning_starts: 1000}}
+  mlp-eps750: {<<: *mlp, ddqn: {eps_steps: 750}}
+  mlp-early-fraction0: {<<: *mlp, ddqn: {early_fraction: 0.0}}
+  mlp-weight-decay0: {<<: *mlp, ddqn: {weight_decay: 0.0}}
+  implicit-gamma0.95: {<<: *implicit, ddqn: {gamma: 0.95}, nca: {q_scale: 10.0}}   # with its own q_scale (Q <= 20)
+  implicit-batch32: {<<: *implicit, ddqn: {batch: 32}}
+  implicit-tau0.01: {<<: *implicit, ddqn: {tau: 0.01}}
+  implicit-acting: {<<: *implicit, ddqn: {lattice_regime: acting}}
+  implicit-persistent: {<<: *implicit, ddqn: {lattice_regime: persistent, next_lattice: after}}
+  implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
+  implicit-q-scale20: {<<: *implicit, nca: {q_scale: 20.0}}
 
 experiments:
   pretraining:
@@ -111,6 +130,17 @@ experiments:
       seeds: 3                     # ours: a diagnostic beside Table V, not a thesis protocol
       control: es
       es: *es_fitness              # the es variant's fitness
+  sensitivity:
+    table: "ours"
+    title: the loop's open settings one at a time around the defaults (DDQN, CartPole; mlp control and new + implicit)
+    variants: [mlp, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
+               mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
+               implicit, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-acting, implicit-persistent,
+               implicit-lattices1, implicit-q-scale20]
+    baselines: [mlp, implicit]
+    overrides:
+      seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol
+      control: ddqn
   lunarlander:
     table: "Figs. 19-20"
     title: DDQN vs ES on LunarLander-v3, 3x budget (explicit pre-training)
@@ -127,6 +157,8 @@ scales:
   long:                          # ours: 3x the paper's DDQN steps and ES generations, the budget at which DDQN learned
     ddqn: {steps: 10500}         # (table3/implicit seed 0: > 500 at step 4600; its best weights held 1441 steps on
     es: {generations: 150}       #  average over 20 fresh episodes, 17 of 20 above 500); the paper's 3500 never passed 500
+  tuned:                         # ours: full with the one paper-fixed value that caps the loop changed: Polyak tau 0.01
+    ddqn: {tau: 0.01}            # instead of 0.1 (mlp control, 3 seeds, gamma 0.99, batch 128: curve mean 662 vs 533)
   full-lattices4:                # full, with 4 lattice configurations per transition (readout noise, feasibility.md)
     ddqn: {lattices: 4}
   smoke:                         # a first look in minutes: tiny budgets, 2 seeds

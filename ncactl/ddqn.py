@@ -246,10 +246,10 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                 result.best_state = {k: v.detach().clone() for k, v in policy.params.items()}
         log(step, values)
         progress(step, d.steps)
-    values = {records.TRAIN_NONFINITE: float(lattices.nonfinite_replaced)}
+    result.nonfinite_replaced = lattices.nonfinite_replaced + (slot_lattices.nonfinite_replaced if persistent else 0)
+    values = {records.TRAIN_NONFINITE: float(result.nonfinite_replaced)}
     log(d.steps, values)
     result.state = {k: v.detach().clone() for k, v in policy.params.items()}
-    result.nonfinite_replaced = lattices.nonfinite_replaced
     result.wall_s = time.time() - started
     envs.close()
     return result
