@@ -37,7 +37,7 @@ lint: $(STAMP)
 # jobs are skipped, so rerunning after an interruption loses only the jobs in flight.
 reproduce: $(STAMP)
 	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))
-	for e in pretraining table1 table2 table3 table4 table5 es-start lunarlander; do \
+	for e in pretraining table1 table2 table3 table4 table5 es-start sensitivity lunarlander; do \
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
 	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(REPORT_OUT); exit $${status:-0}
