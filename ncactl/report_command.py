@@ -36,7 +36,7 @@ def _experiment_table(experiments: Experiments, scale: str) -> dict[str, dict]:
 def _settings(experiments: Experiments, name: str, scale: str) -> dict[str, dict[str, str]]:
     """Variant -> {baseline, setting, value} of a sensitivity experiment (its rows, described)."""
     entry = experiments.entry(name)
-    bases = {experiments.resolve(name, b, scale).arch: experiments.resolve(name, b, scale) for b in entry.baselines}
+    bases = {spec.arch: spec for spec in (experiments.resolve(name, b, scale) for b in entry.baselines)}
     rows = {}
     for variant in entry.variants:
         spec = experiments.resolve(name, variant, scale)

@@ -57,7 +57,7 @@ def _drop_added_defaults(model: Spec, payload: dict) -> dict:
 
 
 class EnvSpec(Spec):
-    id: Literal["CartPole-v1", "LunarLander-v3", "ContextualBandit-v0"] = Field(
+    id: Literal[tuple(ENV_SHAPES)] = Field(  # the supported ids, written once in ENV_SHAPES
         "CartPole-v1", description="gymnasium environment id (ContextualBandit-v0: ncactl's one-step sanity "
                                    "task, reward 1 for action [obs_0 > 0])")
     max_steps: int = Field(2000, ge=1, description="episode step cap (the paper: 2000)")

@@ -18,7 +18,14 @@ import pandas as pd
 
 from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves
 from ncactl.report.paper import THRESHOLDS, paper_note
-from ncactl.report.tables import TABLE_NOTE, experiment_table, pretrain_table, to_markdown, write_table
+from ncactl.report.tables import (
+    PAPER_NOTE,
+    TABLE_NOTE,
+    experiment_table,
+    pretrain_table,
+    to_markdown,
+    write_table,
+)
 
 __all__ = ["write_report"]
 
@@ -206,7 +213,7 @@ def _experiment_section(
     n_failed = int((runs["status"] == "failed").sum())
     caption = f"{title}. {n_done} runs done, {n_failed} failed. " + TABLE_NOTE.format(
         n_boot=n_boot, seed=seed
-    )
+    ) + ("" if settings else PAPER_NOTE)
     write_table(table, tables_dir, f"table_{slug}", caption=caption)
     lines += [
         f"**{label}.** {caption}",

@@ -89,7 +89,8 @@ def paper_row(arch: str, pretrain: str, control: str, env: str) -> dict | None:
     return None if row is None else dict(row)
 
 
-MLP_NOTE: Final = ("ours, not the thesis's: a 4-64-64-2 MLP control trained by the same DDQN loop, "
+MLP_NOTE: Final = ("ours, not the thesis's: an MLP control (observation -> 64 -> 64 -> actions by default) "
+                   "trained by the same DDQN loop, "
                    "replay, targets and validation as the NCA, showing what the loop itself can do")
 
 

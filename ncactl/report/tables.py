@@ -18,6 +18,7 @@ from ncactl.report.stats import bootstrap_ci, iqm, percent
 
 __all__ = [
     "TABLE_COLUMNS",
+    "PAPER_NOTE",
     "TABLE_NOTE",
     "experiment_table",
     "format_cell",
@@ -68,9 +69,9 @@ TABLE_NOTE = (
     "held above 200). average: each run's mean validation score over its whole training curve, "
     "averaged over runs; std: sample standard deviation (ddof=1) of those per-run means; IQM: "
     "interquartile mean of the per-run means; CI low/high: 95% percentile bootstrap interval of "
-    "the average, resampling runs ({n_boot} resamples, seed {seed}). paper columns: the thesis's "
-    "table ('-' where it gives no number)."
+    "the average, resampling runs ({n_boot} resamples, seed {seed})."
 )
+PAPER_NOTE = " paper columns: the thesis's table ('-' where it gives no number)."
 
 _SPEC_KEYS = ("arch", "pretrain", "control", "env")
 
