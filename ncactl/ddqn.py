@@ -204,7 +204,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         lattices.put_back(index, x[:, 0])
         return float(x.detach().abs().max())
 
-    while len(memory) < max(d.batch, d.learning_starts):
+    while memory.n_added < max(d.batch, d.learning_starts):  # counted, so a small memory cannot stall it
         act(0)
     for step in range(1, d.steps + 1):
         acting_absmax = act(step)

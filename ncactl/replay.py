@@ -30,6 +30,7 @@ class ReplayMemory:
         self.done = np.zeros(capacity, np.float32)
         self.n_early = 0
         self.n_main = 0
+        self.n_added = 0  # transitions ever added, including those the ring buffer has dropped
         self._main_cursor = 0
 
     def __len__(self) -> int:
@@ -41,6 +42,7 @@ class ReplayMemory:
 
         ``lattice`` [C, H, W]: the lattice before ``obs`` was processed (memories with a lattice_shape).
         """
+        self.n_added += 1
         if self.n_early < self.early_size:
             slot = self.n_early
             self.n_early += 1

@@ -174,3 +174,20 @@ def test_learning_batch_pairs_each_stored_lattice_with_pool_configurations(make_
         assert (x[3 * b + 1:3 * b + 3] < 7.0 - spec.nca.init_range).all()  # the others: from the pool
     index, x = learning_lattices(pool, None, make_spec().ddqn)
     assert x.shape[0] == make_spec().ddqn.batch * make_spec().ddqn.lattices
+
+
+@pytest.mark.parametrize("starts", [30, 100])  # 100 exceeds the memory's 60 slots: it must not stall
+def test_learning_starts_after_that_many_transitions(make_spec, monkeypatch, starts):
+    spec = make_spec({"ddqn": {"learning_starts": starts, "steps": 2, "validate_every": 100}})
+    added: list[int] = []
+    add = ReplayMemory.add
+
+    def count(self, *args, **kwargs):
+        added.append(1)
+        return add(self, *args, **kwargs)
+
+    monkeypatch.setattr(ReplayMemory, "add", count)
+    before_first_step: list[int] = []
+    train_ddqn(spec, 0, fresh(spec), log=lambda step, values: before_first_step.append(len(added)))
+    assert spec.ddqn.early_memory + spec.ddqn.memory == 60
+    assert starts <= before_first_step[0] - 1 <= starts + spec.ddqn.env_steps  # plus the first step's act
