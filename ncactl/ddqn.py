@@ -190,6 +190,8 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                 x, q = run_env_step(policy.stacked(), x, torch.from_numpy(scaled).view(1, 1, -1), policy, fire)
             action = int(explore.integers(info.n_actions)) if explore.random() < eps else int(q[0, 0].argmax())
             next_obs, reward, terminated, truncated = envs.step(slot, action)
+            if d.reward == "failure":
+                reward = -1.0 if terminated else 0.0
             memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
                        before[0, 0].numpy() if persistent else None)
             if terminated or truncated:

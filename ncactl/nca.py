@@ -374,7 +374,15 @@ def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
     positions = flat_index(nca.input_cells, nca.spec.width)
     x = run_steps(params, x, values, positions, slots, nca.spec, nca.spec.steps, generator,
                   update_noise=update_noise)
-    return x, read_outputs(x, nca.output_cells) * nca.spec.q_scale
+    return x, q_values(read_outputs(x, nca.output_cells), nca.spec)
+
+
+def q_values(outputs: Tensor, spec: NCASpec) -> Tensor:
+    """Q-values from the output cells [..., A] under ``spec.q_readout`` (same shape)."""
+    if spec.q_readout == "direct":
+        return outputs * spec.q_scale
+    value = outputs.mean(dim=-1, keepdim=True)
+    return value * spec.q_scale + (outputs - value) * spec.advantage_scale
 
 
 def mlp_q_values(params: Params, obs: Tensor) -> Tensor:

@@ -93,6 +93,14 @@ class NCASpec(Spec):
     q_scale: float = Field(
         10.0, gt=0.0,
         description="Q = q_scale * last channel (Variengien: 100); keeps Q of ~20 inside the bound")
+    q_readout: Literal["direct", "dueling"] = Field(
+        "direct", json_schema_extra=ADDED,
+        description="how the output cells o_a become Q (ours): direct = q_scale * o_a (CODE_VERSION 0.2.0); "
+                    "dueling = q_scale * mean_a(o) + advantage_scale * (o_a - mean_a(o)), a value and an "
+                    "advantage read at separate gains, so an action gap ~1% of Q needs no 1% precision in a cell")
+    advantage_scale: float = Field(
+        5.0, gt=0.0, json_schema_extra=ADDED,
+        description="gain of the advantage o_a - mean_a(o) under q_readout dueling")
 
 
 class PretrainSpec(Spec):
@@ -156,6 +164,11 @@ class DDQNSpec(Spec):
         0, ge=0, json_schema_extra=ADDED,
         description="transitions collected (at epsilon eps_start) before the first optimisation step; "
                     "at least batch (0: batch, CODE_VERSION 0.2.0)")
+    reward: Literal["env", "failure"] = Field(
+        "env", json_schema_extra=ADDED,
+        description="the reward learning sees (ours; validation always scores the environment's): env = the "
+                    "environment's (CODE_VERSION 0.2.0); failure = -1 on a terminating step and 0 otherwise, "
+                    "CartPole's survival task with Q = 0 for a state that never fails (CartPole-v1 only)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
@@ -214,6 +227,12 @@ class RunSpec(Spec):
     def _mlp_is_not_pretrained(self) -> "RunSpec":
         if self.nca.network == "mlp" and self.pretrain.method != "none":
             raise ValueError("pretrain.method: the mlp network has no lattice to pre-train; use none")
+        return self
+
+    @model_validator(mode="after")
+    def _failure_reward_is_cartpole(self) -> "RunSpec":
+        if self.ddqn.reward == "failure" and self.env.id != "CartPole-v1":
+            raise ValueError("ddqn.reward: failure is CartPole's survival reward; use env for " + self.env.id)
         return self
 
     @model_validator(mode="after")

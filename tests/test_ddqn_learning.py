@@ -191,3 +191,29 @@ def test_learning_starts_after_that_many_transitions(make_spec, monkeypatch, sta
     train_ddqn(spec, 0, fresh(spec), log=lambda step, values: before_first_step.append(len(added)))
     assert spec.ddqn.early_memory + spec.ddqn.memory == 60
     assert starts <= before_first_step[0] - 1 <= starts + spec.ddqn.env_steps  # plus the first step's act
+
+
+@pytest.mark.parametrize("reward", ["env", "failure"])
+def test_the_failure_reward_is_minus_one_on_termination_and_zero_otherwise(make_spec, monkeypatch, reward):
+    spec = make_spec({"ddqn": {"reward": reward, "steps": 60, "env_pool": 2, "validate_every": 100}})
+    stored: list[tuple[float, bool]] = []
+    add = ReplayMemory.add
+
+    def spy(self, obs, action, r, next_obs, done, lattice=None):
+        stored.append((r, done))
+        return add(self, obs, action, r, next_obs, done, lattice)
+
+    monkeypatch.setattr(ReplayMemory, "add", spy)
+    train_ddqn(spec, 0, fresh(spec))
+    terminal = [r for r, done in stored if done]
+    living = [r for r, done in stored if not done]
+    assert terminal and living  # random early CartPole play both survives and fails
+    if reward == "env":
+        assert set(terminal) == set(living) == {1.0}
+    else:
+        assert set(terminal) == {-1.0} and set(living) == {0.0}
+
+
+def test_the_failure_reward_is_only_for_cartpole(make_spec):
+    with pytest.raises(ValueError, match="CartPole"):
+        RunSpec.model_validate(deep_merge(TINY, {"env": {"id": "LunarLander-v3"}, "ddqn": {"reward": "failure"}}))

@@ -226,6 +226,20 @@ def test_run_env_step_reads_scaled_last_channel_at_output_cells(make_spec):
     assert torch.equal(read_outputs(after, nca.output_cells) * nca.spec.q_scale, q)
 
 
+def test_dueling_readout_splits_value_and_action_gap(make_spec):
+    """dueling: mean_a Q = q_scale * mean_a(o), and the gap Q_0 - Q_1 = advantage_scale * (o_0 - o_1)."""
+    spec = make_spec({"nca": {"fire_rate": 1.0, "q_readout": "dueling", "q_scale": 50.0,
+                              "advantage_scale": 5.0}}).nca
+    nca = build(spec)
+    randomise_last_layers(nca, seed=3)
+    x = lattice(nca, 2, seed=1)
+    after, q = run_env_step(nca.stacked(), x, torch.rand(2, 1, 4, generator=gen(2)), nca, gen(0))
+    o = read_outputs(after, nca.output_cells)
+    assert torch.allclose(q.mean(dim=-1), 50.0 * o.mean(dim=-1), atol=1e-5)
+    assert torch.allclose(q[..., 0] - q[..., 1], 5.0 * (o[..., 0] - o[..., 1]), atol=1e-5)
+    assert not torch.allclose(q, 50.0 * o)
+
+
 # ----------------------------------------------------------------------------- bound penalty
 
 def test_bound_penalty_zero_inside_the_bound(make_spec):
