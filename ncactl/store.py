@@ -91,9 +91,13 @@ def training_key(spec: RunSpec, seed: int) -> str:
     return spec_hash({"spec": payload, "seed": seed, "code": CODE_VERSION})
 
 
+# how Q is read from the output cells: control training uses them, pre-training never does
+READOUT_FIELDS = ("q_scale", "q_readout", "advantage_scale")
+
+
 def pretrain_key(spec: RunSpec, seed: int) -> str:
-    """Content hash of everything that determines pre-trained weights."""
-    return spec_hash({"env": spec.env.id, "nca": spec.nca.hash_payload(),
+    """Content hash of everything that determines pre-trained weights (not the Q readout)."""
+    return spec_hash({"env": spec.env.id, "nca": spec.nca.hash_payload(exclude=set(READOUT_FIELDS)),
                       "pretrain": spec.pretrain.hash_payload(), "seed": seed,
                       "code": CODE_VERSION})
 

@@ -298,6 +298,18 @@ def test_an_added_field_at_its_default_leaves_every_content_hash_as_before_it_ex
         RunSpec.model_validate({"pretrain": {"method": "implicit", "explicit_task_weight": 1.0}})
 
 
+def test_the_q_readout_keys_control_training_but_not_pre_training():
+    from ncactl.store import pretrain_key, training_key
+
+    spec = RunSpec.model_validate({"pretrain": {"method": "implicit"}})
+    for change in ({"q_scale": 1.0}, {"q_readout": "dueling"}, {"q_readout": "dueling", "advantage_scale": 2.0}):
+        other = RunSpec.model_validate({"pretrain": {"method": "implicit"}, "nca": change})
+        assert pretrain_key(other, 0) == pretrain_key(spec, 0), change
+        assert training_key(other, 0) != training_key(spec, 0), change
+    wider = RunSpec.model_validate({"pretrain": {"method": "implicit"}, "nca": {"channels": 10}})
+    assert pretrain_key(wider, 0) != pretrain_key(spec, 0)
+
+
 def test_spec_hash_known_value():
     """Pinned: a change here silently invalidates every cached pre-training."""
     assert spec_hash({"a": 1}) == "015abd7f5cc57a2d"
