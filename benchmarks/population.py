@@ -74,16 +74,14 @@ def run(spec: NCASpec, *, members: int = 40, episodes: int = 2, max_steps: int =
 
     def batched():
         with fixed_lattices(lattices.reshape(episodes * members, *module.spec_shape())):
-            last["batched"] = evaluate.run_episodes(params, module, ENV, seeds, max_steps,
-                                                    torch.Generator().manual_seed(1)).score
+            last["batched"] = evaluate.run_episodes(params, module, ENV, seeds, max_steps).score
 
     def one_by_one():
         scores = []
         for p in range(members):
             with fixed_lattices(lattices[:, p]):
                 single = {k: v[p:p + 1] for k, v in params.items()}
-                result = evaluate.run_episodes(single, module, ENV, seeds[:, p:p + 1], max_steps,
-                                               torch.Generator().manual_seed(1))
+                result = evaluate.run_episodes(single, module, ENV, seeds[:, p:p + 1], max_steps)
             scores.append(result.score[:, 0])
         last["one_by_one"] = np.stack(scores, axis=1)
 

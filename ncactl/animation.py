@@ -15,6 +15,7 @@ from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 from ncactl.envs import scale_observation  # noqa: E402
 from ncactl.evaluate import Condition, apply_condition  # noqa: E402
 from ncactl.nca import NCA, random_lattices, run_env_step  # noqa: E402
+from ncactl.seeding import EpisodeStreams  # noqa: E402
 from ncactl.specs import RunSpec  # noqa: E402
 
 MAX_FRAMES = 300
@@ -22,8 +23,13 @@ MAX_FRAMES = 300
 
 @torch.no_grad()
 def write_gif(spec: RunSpec, nca: NCA, path: Path, env_seed: int, max_steps: int,
-              generator: torch.Generator, condition: Condition = Condition()) -> Path:
-    """Play one greedy episode (at most MAX_FRAMES frames) and write it as a GIF."""
+              condition: Condition = Condition()) -> Path:
+    """Play one greedy episode (at most MAX_FRAMES frames) and write it as a GIF.
+
+    The episode's lattice and fire masks come from its env seed's own stream, as in
+    ``evaluate.run_episodes``: the GIF shows the stored episode of that seed.
+    """
+    generator = EpisodeStreams([env_seed])
     env = gym.make(spec.env.id, max_episode_steps=max_steps, render_mode="rgb_array")
     obs, _ = env.reset(seed=env_seed)
     x = random_lattices(1, nca.spec, generator).unsqueeze(1)

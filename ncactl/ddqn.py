@@ -75,11 +75,11 @@ def epsilon(step: int, spec) -> float:
     return spec.eps_start + fraction * (spec.eps_end - spec.eps_start)
 
 
-def validate(nca: NCA, params, spec: RunSpec, episodes: int, rng: np.random.Generator,
-             generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Greedy validation episodes; returns (seeds [E], scores [E], lengths [E])."""
+def validate(nca: NCA, params, spec: RunSpec, episodes: int,
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Greedy validation episodes, each seeded by its own env seed; returns (seeds [E], scores [E], lengths [E])."""
     seeds = episode_seeds(rng, episodes, evaluation=True)
-    result = run_episodes(params, nca, spec.env.id, seeds.reshape(-1, 1), spec.env.max_steps, generator)
+    result = run_episodes(params, nca, spec.env.id, seeds.reshape(-1, 1), spec.env.max_steps)
     return seeds, result.score[:, 0], result.length[:, 0]
 
 
@@ -171,7 +171,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     memory = ReplayMemory(info.obs_dim, d.early_memory, d.memory, d.early_fraction,
                           policy.spec_shape() if persistent else None)
     explore, replay, eval_rng = numpy_rng(seed, "explore"), numpy_rng(seed, "replay"), numpy_rng(seed, "eval")
-    fire, eval_gen = torch_generator(seed, "fire"), torch_generator(seed, "eval")
+    fire = torch_generator(seed, "fire")
     result = ControlResult(state={}, best_state=copy.deepcopy(initial_state))
     best = -np.inf
 
@@ -234,7 +234,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         if d.lattice_regime != "pool":
             values[records.TRAIN_ACTING_ABSMAX] = acting_absmax
         if step % d.validate_every == 0 or step == d.steps:
-            seeds, scores, lengths = validate(policy, policy.stacked(), spec, d.validate_episodes, eval_rng, eval_gen)
+            seeds, scores, lengths = validate(policy, policy.stacked(), spec, d.validate_episodes, eval_rng)
             score = float(scores.mean())
             result.curve_steps.append(step)
             result.curve_scores.append(score)

@@ -270,23 +270,25 @@ def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
 
     Fitness is the mean validation score over ``spec.es.episodes`` episodes from fresh resets
     and fresh lattices, up to ``spec.env.max_steps`` steps. Every individual of a generation
-    sees the same reset seeds (drawn from the "eval" stream), so differences in fitness come from
-    the weights, not from easier start states; lattices and fire masks are still each
-    individual's own draws. Each generation logs ES_BEST, ES_MEAN, ES_SIGMA, ES_P and
-    VALIDATION_SCORE (= the best fitness) at step = generation index.
+    sees the same episode seeds (drawn from the "eval" stream), and an episode's seed also seeds
+    its fresh lattice and fire masks (``evaluate.run_episodes``, CODE_VERSION 0.3.0), so every
+    individual meets the same start states and the same random draws: differences in fitness
+    come from the weights alone (common random numbers), and an episode's draws do not depend on
+    the population it is evaluated in. Each generation logs ES_BEST, ES_MEAN, ES_SIGMA, ES_P
+    and VALIDATION_SCORE (= the best fitness) at step = generation index.
     """
     es, info, started = spec.es, env_info(spec.env.id), time.time()
     nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
     nca.params.load_state_dict(initial_state)
     start = initial_population({k: v.detach() for k, v in nca.params.items()}, 2 * es.mu, es)
-    eval_rng, eval_gen = numpy_rng(seed, "eval"), torch_generator(seed, "eval")
+    eval_rng = numpy_rng(seed, "eval")
     last: dict = {}  # the latest generation's seeds and episodes, for the best individual's eval rows
 
     def fitness_fn(params: Params) -> np.ndarray:
         size = next(iter(params.values())).shape[0]
         seeds = episode_seeds(eval_rng, es.episodes, evaluation=True)
         episodes = run_episodes(params, nca, spec.env.id, np.repeat(seeds[:, None], size, axis=1),
-                                spec.env.max_steps, eval_gen)
+                                spec.env.max_steps)
         last.update(seeds=seeds, episodes=episodes)
         return episodes.score.mean(axis=0)
 

@@ -5,6 +5,11 @@ persists through the episode, up to ``max_steps`` steps. Many episodes and many 
 (an ES population) run in one batched computation: lattices ``[E, P, C, H, W]`` against
 ``E * P`` batched environments.
 
+Every random draw of an episode (its fresh lattice, its fire masks, the noise and damage of a
+condition) comes from the episode's own stream, seeded by its env seed
+(:class:`ncactl.seeding.EpisodeStreams`, CODE_VERSION 0.3.0): an episode scores the same alone
+or in a batch of any size, so every stored (env_seed, score) row can be replayed from its seed.
+
 Robustness conditions (Variengien et al., "Towards self-organized control", robustness study):
 
 - ``clean``: as validation.
@@ -26,6 +31,7 @@ from torch import Tensor
 
 from ncactl.envs import env_info, make_batched_env, scale_observation
 from ncactl.nca import NCA, Params, random_lattices, run_env_step
+from ncactl.seeding import EpisodeStreams, RandomSource, uniform
 
 DAMAGE_PERIOD = 50
 
@@ -56,7 +62,7 @@ class Episodes:
     frames: list | None = None
 
 
-def damage_mask(batch: int, height: int, width: int, generator: torch.Generator) -> Tensor:
+def damage_mask(batch: int, height: int, width: int, generator: RandomSource) -> Tensor:
     """A random disc per lattice (centre U[-0.5, 0.5]^2, radius U[0.3, 0.4], lattice in [-1, 1]^2).
 
     Returns:
@@ -64,22 +70,21 @@ def damage_mask(batch: int, height: int, width: int, generator: torch.Generator)
     """
     rows = torch.linspace(-1, 1, height).view(1, height, 1)
     cols = torch.linspace(-1, 1, width).view(1, 1, width)
-    centre = torch.rand(batch, 2, generator=generator) - 0.5
-    radius = 0.3 + 0.1 * torch.rand(batch, generator=generator)
+    centre = uniform((batch, 2), generator) - 0.5
+    radius = 0.3 + 0.1 * uniform((batch,), generator)
     distance = (rows - centre[:, 0, None, None]) ** 2 + (cols - centre[:, 1, None, None]) ** 2
     return (distance <= radius[:, None, None] ** 2).view(batch, 1, 1, height, width)
 
 
 @torch.no_grad()
 def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_steps: int,
-                 generator: torch.Generator, condition: Condition = Condition(),
-                 record_frames: bool = False) -> Episodes:
+                 condition: Condition = Condition(), record_frames: bool = False) -> Episodes:
     """Greedy episodes for P parameter sets at once.
 
     Args:
         params: population parameters, tensors [P, ...].
-        seeds: int [E, P] reset seeds (episode e of member p).
-        generator: lattice-init, fire-mask and condition stream.
+        seeds: int [E, P] env seeds (episode e of member p): each seeds its reset and its own
+            random stream (lattice, fire masks, condition; module doc).
         record_frames: keep the lattice after every env step (episode 0, member 0).
     Returns:
         Episodes with score and length [E, P].
@@ -93,7 +98,8 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
     # member's parameters, so pairs can leave independently.
     shared = members == 1
     flat = params if shared else {k: v[torch.arange(members).repeat(episodes)] for k, v in params.items()}
-    x = random_lattices(n, nca.spec, generator).view(n, 1, *nca.spec_shape())
+    streams = EpisodeStreams(seeds.reshape(-1))  # row i: flat pair i (episode-major), as x
+    x = random_lattices(n, nca.spec, streams).view(n, 1, *nca.spec_shape())
     if not shared:
         x = x.transpose(0, 1)
     running = np.arange(n)  # flat indices (episode-major) of the pairs still stepping
@@ -105,8 +111,8 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         scaled = scaled.view(-1, 1, scaled.shape[-1]) if shared else scaled.unsqueeze(0)
         if condition.deleted_input is not None:
             scaled[..., condition.deleted_input] = 0.0
-        x, q = run_env_step(flat, x, scaled, nca, generator, update_noise=noise)
-        x = apply_condition(x, condition, t, generator)
+        x, q = run_env_step(flat, x, scaled, nca, streams, update_noise=noise)
+        x = apply_condition(x, condition, t, streams)
         if frames is not None and running[0] == 0:
             frames.append(x[0, 0].clone())
         actions[running] = q.argmax(dim=-1).reshape(-1).numpy()
@@ -117,6 +123,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         if not keep.all():
             running = running[keep]
             index = torch.from_numpy(np.flatnonzero(keep))
+            streams.keep(index)
             if shared:
                 x = x[index]
             else:
@@ -128,12 +135,12 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
     return Episodes(score, length, frames)
 
 
-def apply_condition(x: Tensor, condition: Condition, t: int, generator: torch.Generator) -> Tensor:
+def apply_condition(x: Tensor, condition: Condition, t: int, generator: RandomSource) -> Tensor:
     """Perturb lattices [E, P, C, H, W] after environment step ``t`` as the condition says."""
     if condition.name == "damage" and (t + 1) % DAMAGE_PERIOD == 0:
         e, p, c, h, w = x.shape
         disc = damage_mask(e * p, h, w, generator).view(e, p, 1, h, w)
-        noise = torch.rand(x.shape, generator=generator) * 2 - 1
+        noise = uniform(x.shape, generator) * 2 - 1
         return torch.where(disc, noise, x)
     return x
 

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ncactl.layout import io_layout
+from ncactl.seeding import uniform
 from ncactl.specs import NCASpec
 
 Params = dict[str, Tensor]
@@ -314,7 +315,8 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
 
     Args:
         x: [B, P, C, H, W] lattices; values: [B, P, K] input scalars; positions: long [K] or
-            [B, K] flat input cells; slots: long [K]; generator: fire-mask stream.
+            [B, K] flat input cells; slots: long [K]; generator: fire-mask stream (a torch
+            generator, or ``seeding.EpisodeStreams`` of the B * P lattices' episodes).
         record: if given, the lattice after every step is appended ([B, P, C, H, W] each).
         update_noise: amplitude of U(-a, a) noise added to every update before the fire mask
             (Variengien's noisy update, a robustness condition).
@@ -339,8 +341,8 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         if spec.post_process:
             delta = torch.cat([delta, torch.zeros(b, p, 1, h, w, dtype=x.dtype)], dim=2)
         if update_noise:
-            delta = delta + update_noise * (torch.rand(delta.shape, generator=generator) * 2 - 1)
-        fire = torch.rand(b, p, 1, h, w, generator=generator) < spec.fire_rate
+            delta = delta + update_noise * (uniform(delta.shape, generator) * 2 - 1)
+        fire = uniform((b, p, 1, h, w), generator) < spec.fire_rate
         x = x + delta * fire
         if record is not None:
             record.append(x)
@@ -405,7 +407,7 @@ def bound_penalty(x: Tensor, spec: NCASpec) -> Tensor:
 def random_lattices(n: int, spec: NCASpec, generator: torch.Generator) -> Tensor:
     """Fresh lattices, uniform in [-init_range, init_range]: [n, C, H, W]."""
     shape = (n, spec.channels, spec.height, spec.width)
-    return (torch.rand(shape, generator=generator) * 2 - 1) * spec.init_range
+    return (uniform(shape, generator) * 2 - 1) * spec.init_range
 
 
 class LatticePool:

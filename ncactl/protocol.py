@@ -153,7 +153,7 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
     nca.params.load_state_dict(state)
     seeds = episode_seeds(numpy_rng(seed + 7, "eval"), 1, evaluation=True).reshape(1, 1)
     episode = run_episodes(nca.stacked(), nca, spec.env.id, seeds, min(500, spec.env.max_steps),
-                           torch_generator(seed + 7, "eval"), record_frames=True)
+                           record_frames=True)
     lattice = episode.frames[-1].numpy()
     c, h, w = lattice.shape
     grid = np.indices((c, h, w)).reshape(3, -1)

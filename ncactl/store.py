@@ -38,9 +38,17 @@ import pyarrow.parquet as pq
 
 from ncactl.specs import RunSpec, flatten, spec_hash
 
-CODE_VERSION = "0.2.0"
+CODE_VERSION = "0.3.0"
 """Bumped whenever a change alters results; part of every run id (not the git commit, so
-unrelated commits do not invalidate finished runs; the commit is recorded in the manifest)."""
+unrelated commits do not invalidate finished runs; the commit is recorded in the manifest).
+0.3.0: every evaluation episode draws its lattice, fire masks and conditions from its own
+seed's stream (validation curves, ES fitness and evaluations changed). ``tests/test_golden.py``
+fails when the numbers of a tiny run change while this stays the same."""
+
+PRETRAIN_CODE_VERSION = "0.2.0"
+"""Part of every pre-training cache key; bumped whenever a change alters pre-trained weights. Kept
+apart from CODE_VERSION so a change to control training or evaluation (0.3.0) leaves the
+committed pre-training cache valid (pre-training is bit for bit what it was at 0.2.0)."""
 
 METRICS_SCHEMA = pa.schema([("stage", pa.string()), ("step", pa.int64()), ("key", pa.string()),
                             ("value", pa.float64())])
@@ -95,7 +103,7 @@ def pretrain_key(spec: RunSpec, seed: int) -> str:
     """Content hash of everything that determines pre-trained weights."""
     return spec_hash({"env": spec.env.id, "nca": spec.nca.hash_payload(),
                       "pretrain": spec.pretrain.hash_payload(), "seed": seed,
-                      "code": CODE_VERSION})
+                      "code": PRETRAIN_CODE_VERSION})
 
 
 def write_parquet(frame: pd.DataFrame, path: Path, schema: pa.Schema | None = None) -> None:

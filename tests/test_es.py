@@ -18,7 +18,7 @@ from ncactl.es import (
     truncation_select,
 )
 from ncactl.evaluate import run_episodes
-from ncactl.nca import NCA, random_lattices, stack_params
+from ncactl.nca import NCA, stack_params
 from ncactl.specs import EnvSpec, ESSpec, NCASpec, RunSpec
 
 torch.set_num_threads(1)
@@ -145,22 +145,19 @@ def test_nonfinite_individuals_are_never_selected():
 
 
 def test_batched_population_episodes_equal_one_by_one():
-    # fire_rate 1.0: every cell fires, so the fire-mask draws (whose order depends on P) do not
-    # matter. The fresh lattices are drawn [E * P] at once, member p of episode 0 taking block p;
-    # alone, member k gets the same lattice when k lattices are drawn first from the same stream.
-    spec = TINY_NCA.model_copy(update=dict(fire_rate=1.0))
-    ncas = [_random_nca(seed, spec) for seed in (20, 21, 22)]
+    # An episode's lattice and fire masks come from its env seed's stream: member k of a population
+    # and the same NCA alone meet the same draws.
+    ncas = [_random_nca(seed, TINY_NCA) for seed in (20, 21, 22)]
     population = stack_params([_state(n) for n in ncas])
+    behaviours = set()
     for env_seed in (3, 4):
-        batched = run_episodes(population, ncas[0], "CartPole-v1", np.full((1, 3), env_seed), 200,
-                               torch.Generator().manual_seed(5))
+        batched = run_episodes(population, ncas[0], "CartPole-v1", np.full((1, 3), env_seed), 200)
         for k, nca in enumerate(ncas):
-            generator = torch.Generator().manual_seed(5)
-            random_lattices(k, spec, generator)
-            alone = run_episodes(nca.stacked(), nca, "CartPole-v1", np.full((1, 1), env_seed), 200, generator)
+            alone = run_episodes(nca.stacked(), nca, "CartPole-v1", np.full((1, 1), env_seed), 200)
             assert alone.score[0, 0] == batched.score[0, k]
             assert alone.length[0, 0] == batched.length[0, k]
-    assert len({float(s) for s in batched.score[0]}) > 1  # the three NCAs do behave differently
+        behaviours.add(tuple(batched.score[0].tolist()))
+    assert any(len(set(scores)) > 1 for scores in behaviours)  # the three NCAs do behave differently
 
 
 def _tiny_run(generations: int, max_steps: int, **es) -> RunSpec:
