@@ -44,6 +44,7 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
 MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
 VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
+SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -53,10 +54,11 @@ def fail(message: str, code: int = 2) -> None:
 
 def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, scale: str, seeds: int | None,
               seed: int | None, workers: int, backend: str, ray_address: str | None, force: bool, quiet: bool,
-              mlflow_uri: str | None, no_mlflow: bool, stage: str | None = None,
+              mlflow_uri: str | None, no_mlflow: bool, skip_failed: bool = False, stage: str | None = None,
               variants: list[str] | None = None) -> None:
-    """Expand, run and summarise jobs; exit 1 when any failed."""
+    """Expand, run and summarise jobs; exit 1 when any failed, 130 when a signal stopped them."""
     from ncactl import protocol
+    from ncactl.interrupts import EXIT_STATUS, Interrupted
     from ncactl.store import mirror_to_mlflow
 
     if seeds is not None and seed is not None:
@@ -92,9 +94,16 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 
         try:
             summary = protocol.run_jobs(jobs, store, workers=workers, backend=backend, ray_address=ray_address,
-                                        force=force, on_outcome=on_outcome, progress=on_progress)
+                                        force=force, skip_failed=skip_failed, on_outcome=on_outcome,
+                                        progress=on_progress)
         except (StoreError, RuntimeError) as error:
             fail(str(error))
+        except Interrupted as stop:
+            bar.stop()
+            console.print(f"interrupted: {stop.done} done, {stop.not_started} not started ({stop}: nothing "
+                          f"is stored for the jobs in flight; the same command runs the {stop.not_started})",
+                          soft_wrap=True, highlight=False)
+            raise typer.Exit(EXIT_STATUS) from None
     if not no_mlflow:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -116,7 +125,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
              experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
              workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
              force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
+             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
     """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
 
     Weights are cached by a content hash, so `ncactl train` reuses them. For a train experiment
@@ -126,7 +135,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, stage="pretrain", variants=variant)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, stage="pretrain", variants=variant)
 
 
 @app.command()
@@ -135,17 +144,19 @@ def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. 
           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
           workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
           force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
+          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
     """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
 
-    Finished jobs are skipped (same run id); `--force` reruns them. A job whose training is
+    Finished jobs are skipped (same run id); `--force` reruns them; jobs stored as failed run
+    again unless `--skip-failed`. Ctrl-C (or SIGTERM) stops at once, stores nothing for the jobs in
+    flight and exits 130; the same command then runs what is missing. A job whose training is
     already stored under another experiment (Table I "new" is Table III "standard") is reused:
     its run folder is copied, not trained again. Examples:
     `ncactl train table3 --seeds 10 --workers 2`, `ncactl train table5 --variant es --seed 0`.
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, variants=variant)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, variants=variant)
 
 
 @app.command()
@@ -155,7 +166,7 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
            force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-           no_mlflow: NoMirrorOpt = False) -> None:
+           no_mlflow: NoMirrorOpt = False, skip_failed: SkipFailedOpt = False) -> None:
     """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
 
     `--no-pre-process --no-post-process` is the old architecture. Example:
@@ -165,7 +176,8 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
                (False, True): "new-no-post-process", (True, True): "old"}[(no_pre_process, no_post_process)]
     _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=None,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, variants=[variant] if variant else None)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed,
+              variants=[variant] if variant else None)
 
 
 @app.command()

@@ -5,12 +5,17 @@ to end: pre-training (from the content-hashed cache when another job already com
 control training, per-run metrics, and an atomic commit of the run folder. Jobs run in this
 process, in a local process pool (one torch thread per worker), or as Ray tasks; the result of a
 job depends only on its spec and seed, never on the executor.
+
+A stored failure is not "done": a rerun retries it (``skip_failed`` keeps it). SIGINT / SIGTERM
+stop a protocol at once (:mod:`ncactl.interrupts`): nothing more is scheduled, the jobs in flight
+are abandoned without a trace, and :class:`~ncactl.interrupts.Interrupted` says what is stored.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import multiprocessing
 import time
 import traceback
 from collections.abc import Callable
@@ -23,7 +28,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import torch
 
-from ncactl import records
+from ncactl import interrupts, records
 from ncactl.specs import Experiments, RunSpec
 from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
@@ -185,6 +190,7 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
                          model=_tensor_bytes(model), summary=summary)
         return Outcome(job.name, "done", wall_s=time.time() - started)
     except Exception as error:  # a job's failure is stored, never allowed to stop the protocol
+        _raise_if_interrupted(error)
         reason = f"{type(error).__name__}: {error}"
         detail = traceback.format_exc(limit=3)
         store.commit_run(spec, job.seed, recorder, status="failed", reason=reason, started=started,
@@ -203,17 +209,28 @@ def cache_pretraining(job: Job, store: Store, progress: records.Progress = recor
     try:
         ensure_pretrained(job, store, progress)
     except Exception as error:  # like ``execute``: a failure is reported, the other jobs go on
+        _raise_if_interrupted(error)
         return Outcome(job.name, "failed", f"{type(error).__name__}: {error}", time.time() - started)
     return Outcome(job.name, "done", wall_s=time.time() - started)
 
 
+def _raise_if_interrupted(error: Exception) -> None:
+    """A job that fails after SIGINT / SIGTERM failed because of it: never store that failure."""
+    signum = interrupts.received()
+    if signum is not None:
+        raise interrupts.Interrupted(signum) from error
+
+
 def run_locked(job: Job, store_root: str, force: bool,
-               progress: records.Progress = records.no_progress, reuse: bool | None = None) -> Outcome:
+               progress: records.Progress = records.no_progress, reuse: bool | None = None,
+               skip_failed: bool = False) -> Outcome:
     """Run a job unless it is done or another process holds it (the unit every executor calls).
 
-    With ``reuse`` (default: unless forced) a job whose training is stored under another
-    experiment / variant copies that run folder instead of training again. A copy is not
-    refreshed when its source is later rerun with ``--force``; force the copy's experiment too.
+    A job stored as failed runs again unless ``skip_failed``; when it fails again with the same
+    reason, the outcome says so (a diverging model fails deterministically). With ``reuse``
+    (default: unless forced) a job whose training is stored under another experiment / variant
+    copies that run folder instead of training again. A copy is not refreshed when its source is
+    later rerun with ``--force``; force the copy's experiment too.
     """
     torch.set_num_threads(1)
     store = Store(store_root, job.scale)
@@ -225,8 +242,10 @@ def run_locked(job: Job, store_root: str, force: bool,
     except Exception:
         return Outcome(job.name, "busy")
     try:
-        if not force and store.is_done(job.spec, job.seed):
+        if not force and store.is_done(job.spec, job.seed, count_failed=skip_failed):
             return Outcome(job.name, "skipped")
+        earlier = store.manifest(store.run_dir(job.spec.experiment, job.spec.variant, job.seed)) \
+            if store.stored_status(job.spec, job.seed) == "failed" else None
         reuse = not force if reuse is None else reuse
         source = store.find_training(job.spec, job.seed) if reuse else None
         if source is not None:
@@ -235,7 +254,10 @@ def run_locked(job: Job, store_root: str, force: bool,
                 return Outcome(job.name, "reused")
             except OSError:  # the source moved under us (rerun elsewhere with --force): train instead
                 pass
-        return execute(job, store, progress)
+        outcome = execute(job, store, progress)
+        if earlier and outcome.status == "failed" and outcome.reason == earlier.get("reason"):
+            outcome.reason += " (failed again, as the stored run did: the failure is deterministic)"
+        return outcome
     finally:
         lock.release()
 
@@ -243,37 +265,72 @@ def run_locked(job: Job, store_root: str, force: bool,
 # ---------------------------------------------------------------------- executors
 
 def run_jobs(jobs: list[Job], store: Store, *, workers: int = 1, backend: str = "local",
-             ray_address: str | None = None, force: bool = False,
+             ray_address: str | None = None, force: bool = False, skip_failed: bool = False,
              on_outcome: Callable[[Outcome], None] = lambda outcome: None,
              progress: records.Progress = records.no_progress) -> ProtocolSummary:
     """Run jobs, skipping finished ones; failures are stored and the rest go on.
 
     A job whose training (``store.training_key``) another job of this call or an earlier run
     already does is not trained again: the first runs, and the others copy its folder after.
+    A job stored as failed runs again unless ``skip_failed``.
+
+    Raises:
+        interrupts.Interrupted: SIGINT / SIGTERM arrived. No job was started after it, the jobs in
+            flight were abandoned (pool workers terminated) with nothing stored for them, their
+            partial folders removed; the exception counts what is stored and what a rerun runs.
     """
     store.ensure_writable()
     store.clean_partial()
     summary = ProtocolSummary()
     root = str(store.root)
     first, later = split_duplicates(jobs)
-    if backend == "ray":
-        _run_ray(first, root, force, ray_address, workers, summary, on_outcome)
-    elif workers <= 1:
-        for job in first:
-            _record(summary, on_outcome, run_locked(job, root, force, progress))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(run_locked, job, root, force) for job in first]
-            for future in as_completed(futures):
-                _record(summary, on_outcome, future.result())
-    status = {o.job: o.status for o in summary.outcomes}
-    for job, original in later:  # copies of what ``first`` just trained (with --force: retrained), here
-        if status[original.name] in ("failed", "busy"):  # never retrain serially what the pool could not finish
-            why = "failed" if status[original.name] == "failed" else "is held by another process"
-            _record(summary, on_outcome, Outcome(job.name, status[original.name], f"same training as {original.name}, which {why}"))
-            continue
-        _record(summary, on_outcome, run_locked(job, root, force, reuse=True))
+    with interrupts.interruptible():
+        try:
+            if backend == "ray":
+                _run_ray(first, root, force, skip_failed, ray_address, workers, summary, on_outcome)
+            elif workers <= 1:
+                for job in first:
+                    _record(summary, on_outcome, run_locked(job, root, force, progress, skip_failed=skip_failed))
+            else:
+                _run_pool(first, root, force, skip_failed, workers, summary, on_outcome)
+            status = {o.job: o.status for o in summary.outcomes}
+            for job, original in later:  # copies of what ``first`` just trained (with --force: retrained), here
+                if status[original.name] in ("failed", "busy"):  # never retrain serially what the pool could not finish
+                    why = "failed" if status[original.name] == "failed" else "is held by another process"
+                    _record(summary, on_outcome, Outcome(job.name, status[original.name], f"same training as {original.name}, which {why}"))
+                    continue
+                _record(summary, on_outcome, run_locked(job, root, force, reuse=True, skip_failed=skip_failed))
+        except interrupts.Interrupted as stop:
+            store.clean_partial()  # every writer is gone: their temporaries are leftovers now
+            stored = sum(_stored(job, store, skip_failed) for job in jobs)
+            raise interrupts.Interrupted(stop.signum, done=stored, not_started=len(jobs) - stored) from None
     return summary
+
+
+def _stored(job: Job, store: Store, skip_failed: bool) -> bool:
+    """Whether a rerun would skip this job: its result (run folder, or cache entry) is stored."""
+    if job.cache_only:
+        return job.spec.pretrain.method == "none" or store.cached_pretrain(pretrain_key(job.spec, job.seed)) is not None
+    return Store(store.root, job.scale).is_done(job.spec, job.seed, count_failed=skip_failed)
+
+
+def _run_pool(jobs: list[Job], root: str, force: bool, skip_failed: bool, workers: int,
+              summary: ProtocolSummary, on_outcome: Callable[[Outcome], None]) -> None:
+    """Jobs in a local process pool; on Interrupted, cancel the queue and terminate the workers."""
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=interrupts.worker_init)
+    try:
+        futures = [pool.submit(run_locked, job, root, force, skip_failed=skip_failed) for job in jobs]
+        for future in as_completed(futures):
+            _record(summary, on_outcome, future.result())
+    except interrupts.Interrupted:
+        pool.shutdown(wait=False, cancel_futures=True)
+        for worker in multiprocessing.active_children():  # the pool's workers: abandon their jobs
+            worker.terminate()
+        for worker in multiprocessing.active_children():
+            worker.join()
+        raise
+    finally:
+        pool.shutdown(wait=True)
 
 
 def split_duplicates(jobs: list[Job]) -> tuple[list[Job], list[tuple[Job, Job]]]:
@@ -294,7 +351,7 @@ def _record(summary: ProtocolSummary, on_outcome: Callable[[Outcome], None], out
     on_outcome(outcome)
 
 
-def _run_ray(jobs, root, force, address, workers, summary, on_outcome) -> ProtocolSummary:
+def _run_ray(jobs, root, force, skip_failed, address, workers, summary, on_outcome) -> ProtocolSummary:
     try:
         import ray
     except ImportError:
@@ -304,11 +361,16 @@ def _run_ray(jobs, root, force, address, workers, summary, on_outcome) -> Protoc
         kwargs = {"address": address} if address else {"num_cpus": max(1, workers), "include_dashboard": False}
         ray.init(**kwargs, log_to_driver=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
     task = ray.remote(num_cpus=1)(run_locked)
-    pending = [task.remote(job, root, force) for job in jobs]
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        _record(summary, on_outcome, ray.get(ready[0]))
-    if started_here:
-        ray.shutdown()
+    pending = [task.remote(job, root, force, skip_failed=skip_failed) for job in jobs]
+    try:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            _record(summary, on_outcome, ray.get(ready[0]))
+    except interrupts.Interrupted:
+        for ref in pending:  # force: kill the worker processes of the jobs in flight
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started_here:
+            ray.shutdown()
     return summary
-

@@ -203,11 +203,18 @@ class Store:
         except (OSError, ValueError):
             return None
 
-    def is_done(self, spec: RunSpec, seed: int) -> bool:
-        """True when this exact job (same run id) finished, done or failed, earlier."""
+    def stored_status(self, spec: RunSpec, seed: int) -> str | None:
+        """"done" or "failed" when this exact job (same run id) was stored earlier, else None."""
         manifest = self.manifest(self.run_dir(spec.experiment, spec.variant, seed))
-        return bool(manifest) and manifest.get("run_id") == run_id(spec, seed) and \
-            manifest.get("status") in ("done", "failed")
+        if not manifest or manifest.get("run_id") != run_id(spec, seed):
+            return None
+        return manifest.get("status") if manifest.get("status") in ("done", "failed") else None
+
+    def is_done(self, spec: RunSpec, seed: int, *, count_failed: bool = False) -> bool:
+        """True when this exact job (same run id) finished earlier as done; a failed run counts
+        only with ``count_failed`` (``--skip-failed``): by default a rerun retries it."""
+        status = self.stored_status(spec, seed)
+        return status == "done" or (count_failed and status == "failed")
 
     def job_lock(self, spec: RunSpec, seed: int) -> filelock.FileLock:
         """A lock that keeps two processes from running the same job."""

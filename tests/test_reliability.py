@@ -1,8 +1,10 @@
-"""Faults injected for real: SIGKILL mid-protocol, concurrent invocations, corrupt files, determinism."""
+"""Faults injected for real: SIGKILL, SIGINT and SIGTERM mid-protocol, stored failures, concurrent
+invocations, corrupt files, determinism."""
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
 import signal
@@ -82,6 +84,80 @@ def test_sigkill_mid_protocol_then_resume_runs_only_the_missing_jobs(slow_file: 
         assert store.manifest(folder)["status"] == "done"
         for name in ("metrics.parquet", "evals.parquet"):
             pq.read_table(folder / name)
+
+
+@pytest.mark.parametrize("signum, workers, whole_group", [(signal.SIGINT, 2, True), (signal.SIGTERM, 1, False)],
+                         ids=["ctrl-c-with-2-workers", "sigterm-serial"])
+def test_a_signal_mid_protocol_stores_no_failure_and_the_rerun_runs_exactly_the_missing_jobs(
+        slow_file: Path, tmp_path: Path, signum: int, workers: int, whole_group: bool) -> None:
+    """Issue 23, defect 1: a Ctrl-C stored bogus failures that no rerun retried. A terminal's Ctrl-C
+    reaches the whole process group (workers too); a SIGTERM from a supervisor, the parent only."""
+    results = tmp_path / "results"
+    args = ("train", "table2", "--experiments", str(slow_file), "--results", str(results), "--no-mlflow",
+            "--quiet", "--workers", str(workers))
+    process = _start(*args)
+    store = Store(results)
+    deadline = time.time() + 240
+    while not store.run_folders() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    at_signal = len(store.run_folders())
+    (os.killpg if whole_group else os.kill)(process.pid, signum)
+    sent = time.time()
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert time.time() - sent < 30, "queued jobs must not start after the signal"  # a job takes ~5 s here
+    assert "Traceback" not in stderr
+    match = re.search(r"interrupted: (\d+) done, (\d+) not started", stderr)
+    assert match, stderr
+    stored = store.run_folders()
+    assert 1 <= at_signal <= len(stored) <= at_signal + workers < JOBS + workers
+    assert [store.manifest(f)["status"] for f in stored] == ["done"] * len(stored)  # no bogus failures
+    assert (int(match[1]), int(match[2])) == (len(stored), JOBS - len(stored))
+    leftovers = [*store.runs.rglob(".tmp-*"), *store.runs.rglob(".trash-*"), *store.cache.glob(".tmp-*")]
+    assert not leftovers
+    resumed = run_ncactl(*args, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    done, skipped, _ = _counts(resumed.stderr)  # and none failed
+    assert (done, skipped) == (JOBS - len(stored), len(stored))
+    assert [store.manifest(f)["status"] for f in store.run_folders()] == ["done"] * JOBS
+
+
+def test_a_stored_failure_is_retried_unless_skip_failed(slow_file: Path, tmp_path: Path) -> None:
+    """Issue 23, defect 1: ``is_done`` counted failed runs as done, so a bogus failure stayed forever."""
+    results = tmp_path / "results"
+    args = ("train", "table3", "--experiments", str(slow_file), "--results", str(results), "--seed", "0",
+            "--no-mlflow", "--quiet")
+    first = CliRunner().invoke(app, list(args))
+    assert first.exit_code == 0, first.output
+    store = Store(results)
+    folder = store.run_dir("table3", "implicit", 0)
+    manifest, evals = store.manifest(folder), _frame_hash(folder / "evals.parquet")
+    bogus = {**manifest, "status": "failed", "reason": "AttributeError: partially initialized module"}
+    (folder / "manifest.json").write_text(json.dumps(bogus))  # what a Ctrl-C used to leave
+    skipped = CliRunner().invoke(app, [*args, "--skip-failed"])
+    assert skipped.exit_code == 0 and "0 done" in skipped.output and "2 already done" in skipped.output
+    assert store.manifest(folder)["status"] == "failed"
+    retried = CliRunner().invoke(app, list(args))
+    assert retried.exit_code == 0, retried.output
+    assert "1 done" in retried.output and "1 already done" in retried.output
+    assert store.manifest(folder)["status"] == "done" and store.manifest(folder)["finished"] > manifest["finished"]
+    assert _frame_hash(folder / "evals.parquet") == evals  # the retry reproduces the run
+
+
+def test_a_diverging_job_is_retried_and_says_it_failed_again(slow_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    args = ["train", "faulty", "--experiments", str(slow_file), "--results", str(results), "--scale", "smoke",
+            "--no-mlflow", "--quiet"]
+    assert CliRunner().invoke(app, args).exit_code == 1
+    store = Store(results, "smoke")
+    folder = store.run_dir("faulty", "diverging", 0)
+    finished = store.manifest(folder)["finished"]
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 1 and "1 already done" in again.output and "1 failed" in again.output
+    assert "failed again" in again.output
+    assert store.manifest(folder)["status"] == "failed" and store.manifest(folder)["finished"] > finished
+    kept = CliRunner().invoke(app, [*args, "--skip-failed"])
+    assert kept.exit_code == 0 and "2 already done" in kept.output
 
 
 def test_two_concurrent_invocations_run_each_job_once(slow_file: Path, tmp_path: Path) -> None:
