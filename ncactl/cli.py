@@ -10,6 +10,7 @@ import dataclasses
 import os
 import sys
 import warnings
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -31,18 +32,31 @@ criticality_app = typer.Typer(no_args_is_help=True, help="Criticality tools: the
 app.add_typer(criticality_app, name="criticality")
 console = Console(stderr=True)
 
+
+
+class Backend(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+class Weights(StrEnum):
+    final = "final"
+    best = "best"
+
+
 ExperimentsOpt = Annotated[Path, typer.Option("--experiments", help="experiment spec file")]
 ResultsOpt = Annotated[Path, typer.Option("--results", help="results directory (the store)")]
 ScaleOpt = Annotated[str, typer.Option("--scale", help="named scale from experiments.yaml: smoke | full | long | full-lattices4")]
 SeedsOpt = Annotated[int | None, typer.Option("--seeds", min=1, help="run seeds 0..N-1 (default: the spec's)")]
 SeedOpt = Annotated[int | None, typer.Option("--seed", min=0, help="run this one seed")]
 WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="parallel jobs (one torch thread each)")]
-BackendOpt = Annotated[str, typer.Option("--backend", help="local | ray")]
+BackendOpt = Annotated[Backend, typer.Option("--backend", help="where jobs run: a local process pool or Ray")]
 RayOpt = Annotated[str | None, typer.Option("--ray-address", help="join this Ray cluster (default: local)")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="rerun jobs that are already done")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
 MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
 VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
+WeightsOpt = Annotated[Weights, typer.Option("--weights", help="final (end of training) or best (best validation point)")]
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
 SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
 
@@ -63,8 +77,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 
     if seeds is not None and seed is not None:
         fail("give --seeds or --seed, not both")
-    if backend not in ("local", "ray"):
-        fail(f"--backend must be local or ray, not {backend!r}")
+    backend = Backend(backend).value
     try:
         specs = load_experiments(experiments)
         jobs = protocol.expand(specs, experiment_names, scale=scale, seeds=seeds, seed=seed, variants=variants)
@@ -123,7 +136,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in experiments.yaml")],
              seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
              experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-             workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+             workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
              force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
              no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
     """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
@@ -142,7 +155,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
 def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. table3")],
           seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-          workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+          workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
           force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
           no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
     """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
@@ -164,7 +177,7 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
            no_post_process: Annotated[bool, typer.Option("--no-post-process", help="the variant without the post-process")] = False,
            seeds: SeedsOpt = None, scale: ScaleOpt = "full",
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-           workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+           workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
            force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
            no_mlflow: NoMirrorOpt = False, skip_failed: SkipFailedOpt = False) -> None:
     """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
@@ -185,18 +198,26 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
              episodes: Annotated[int, typer.Option("--episodes", min=1, help="episodes")] = 10,
              max_steps: Annotated[int, typer.Option("--max-steps", min=1, help="episode cap")] = 2000,
              condition: Annotated[str, typer.Option("--condition", help="clean | noisy-update | damage | delete-input:<i>")] = "clean",
-             weights: Annotated[str, typer.Option("--weights", help="final | best")] = "final",
+             weights: WeightsOpt = Weights.final,
              gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here")] = None,
              seed: Annotated[int, typer.Option("--seed", min=0, help="evaluation seed")] = 0,
              results: ResultsOpt = Path("results")) -> None:
-    """Evaluate a trained controller under a robustness condition; store and print the scores."""
+    """Evaluate a trained controller under a robustness condition; store and print the scores.
+
+    The episodes are added to the run folder's robustness.parquet, keyed by weights, condition,
+    seed, episodes, max steps and code version: earlier rows are never replaced, and an evaluation
+    already stored is shown, not run again. An episode's score depends on its seed alone.
+    """
     from ncactl.evaluation_command import evaluate_run
 
     try:
-        table = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
-                             weights=weights, gif=gif, seed=seed)
+        table, added = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
+                                    weights=weights.value, gif=gif, seed=seed)
     except (StoreError, ValueError, SpecError) as error:
         fail(str(error))
+    if not added:
+        console.print("already stored (same weights, condition, seed, episodes, max steps and code version): "
+                      "showing the stored episodes", highlight=False)
     out = Table(title=f"{run}: {condition}")
     for column in table.columns:
         out.add_column(str(column))
@@ -239,7 +260,7 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
 @criticality_app.command("reach")
 def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training or a control run), or a run id")],
           samples: Annotated[int, typer.Option("--samples", min=16, help="random observations (fresh lattices)")] = 512,
-          weights: Annotated[str, typer.Option("--weights", help="final | best")] = "final",
+          weights: WeightsOpt = Weights.final,
           seed: Annotated[int, typer.Option("--seed", min=0, help="seed of observations, lattices and fire masks")] = 0,
           results: ResultsOpt = Path("results")) -> None:
     """How much of the observation the output cells carry: R^2 of a linear fit, stored in reach.parquet.
@@ -248,17 +269,22 @@ def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training 
     output cells' information channels on them. Near 1: a readout can act on the input; near 0
     (chance is about n_obs / samples): the output cells are blind to it. Example:
     `ncactl criticality reach results/runs/experiment=pretraining/variant=explicit/seed=0`.
+    Rows are added beside the stored ones (keyed by weights, samples, seed, code version), never
+    replaced; a setting already stored is shown, not computed again.
     """
-    from ncactl.evaluation_command import reach_of_run
+    from ncactl.evaluation_command import REACH_KEYS, reach_of_run
 
     try:
-        row = reach_of_run(run, Store(results), samples=samples, weights=weights, seed=seed)
+        row, added = reach_of_run(run, Store(results), samples=samples, weights=weights.value, seed=seed)
     except (StoreError, ValueError, SpecError) as error:
         fail(str(error))
-    out = Table(title=f"{run}: input reach ({weights} weights, {samples} samples)")
+    if not added:
+        console.print("already stored (same weights, samples, seed and code version): showing the stored row",
+                      highlight=False)
+    out = Table(title=f"{run}: input reach ({weights.value} weights, {samples} samples)")
     out.add_column("measure")
     out.add_column("value", justify="right")
-    for column in (c for c in row.columns if c not in ("weights", "samples", "seed")):
+    for column in (c for c in row.columns if c not in REACH_KEYS):
         out.add_row(column, f"{float(row[column].iloc[0]):.3f}")
     Console().print(out)
 

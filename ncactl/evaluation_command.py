@@ -1,6 +1,11 @@
 """Commands on one stored controller: ``ncactl evaluate`` (episodes under a robustness condition)
 and ``ncactl criticality reach`` (what of the observation reaches the output cells); both store
-their rows as Parquet in the run folder."""
+their rows as Parquet in the run folder.
+
+Stored rows are never replaced: each evaluation is keyed by everything that defines its numbers
+(:data:`EVALUATION_KEYS`, :data:`REACH_KEYS`, the code version included) and appended beside the
+earlier ones; asking again for an evaluation that is stored returns the stored rows.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +20,22 @@ from ncactl.evaluate import Condition, run_episodes
 from ncactl.nca import NCA
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import RunSpec
-from ncactl.store import Store, StoreError, load_model_bytes, read_run, write_parquet
+from ncactl.store import (
+    CODE_VERSION,
+    Store,
+    StoreError,
+    append_rows,
+    ensure_writable_file,
+    find_rows,
+    load_model_bytes,
+    read_run,
+)
+
+EVALUATION_KEYS = ["condition", "weights", "eval_seed", "episodes", "max_steps", "code_version"]
+"""What defines an evaluation in ``robustness.parquet`` (the episode seeds follow from seed and count)."""
+REACH_KEYS = ["weights", "samples", "seed", "code_version"]
+"""What defines a row of ``reach.parquet``."""
+WEIGHTS = ("final", "best")
 
 
 def find_run(store: Store, run: str) -> Path:
@@ -32,6 +52,8 @@ def find_run(store: Store, run: str) -> Path:
 
 
 def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]:
+    if weights not in WEIGHTS:
+        raise ValueError(f"unknown weights {weights!r}; use {' or '.join(WEIGHTS)}")
     data = read_run(folder)
     if data["manifest"].get("status") != "done":
         raise StoreError(f"{folder} is a failed run: {data['manifest'].get('reason', '')}")
@@ -47,52 +69,60 @@ def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]
     return spec, nca
 
 
-def replace_rows(path: Path, rows: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
-    """Write ``rows`` into the Parquet file at ``path``, replacing stored rows with the same values
-    in ``keys`` (``rows`` must hold one combination of them); return the file's rows."""
-    if path.is_file():
-        old = pd.read_parquet(path)
-        same = (old[keys] == rows[keys].iloc[0]).all(axis=1)
-        rows = pd.concat([old[~same], rows], ignore_index=True)
-    write_parquet(rows, path)
-    return rows
-
-
 def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condition: str, weights: str,
-                 gif: Path | None, seed: int) -> pd.DataFrame:
-    """Evaluate; append rows to ``robustness.parquet`` in the run folder; return a summary table."""
+                 gif: Path | None, seed: int) -> tuple[pd.DataFrame, bool]:
+    """Evaluate; append the episodes to ``robustness.parquet`` in the run folder.
+
+    Every argument is checked (and the GIF's folder probed) before any episode runs.
+
+    Returns:
+        (a one-row summary of this evaluation's episodes, True when they were run and added now;
+        False: the same evaluation was stored already and its stored rows are summarised).
+    """
+    if gif is not None:
+        ensure_writable_file(gif)
     folder = find_run(store, run)
     spec, nca = load_controller(folder, weights)
     parsed = Condition.parse(condition, nca.n_obs)
     seeds = episode_seeds(numpy_rng(seed, "eval"), episodes, evaluation=True)
-    with torch.no_grad():
-        result = run_episodes(nca.stacked(), nca, spec.env.id, seeds.reshape(-1, 1), max_steps,
-                              torch_generator(seed, "eval"), parsed)
-    rows = pd.DataFrame({"condition": condition, "weights": weights, "episode": np.arange(episodes),
-                         "env_seed": seeds, "score": result.score[:, 0].astype(float),
-                         "length": result.length[:, 0].astype(np.int64), "max_steps": max_steps})
-    rows = replace_rows(folder / "robustness.parquet", rows, ["condition", "weights"])
+    key = dict(zip(EVALUATION_KEYS, (condition, weights, seed, episodes, max_steps, CODE_VERSION), strict=True))
+    path = folder / "robustness.parquet"
+    mine, added = find_rows(path, key), False
+    if mine is None:
+        with torch.no_grad():
+            result = run_episodes(nca.stacked(), nca, spec.env.id, seeds.reshape(-1, 1), max_steps, parsed)
+        rows = pd.DataFrame({"condition": condition, "weights": weights, "episode": np.arange(episodes),
+                             "env_seed": seeds, "score": result.score[:, 0].astype(float),
+                             "length": result.length[:, 0].astype(np.int64), "max_steps": max_steps,
+                             "eval_seed": seed, "episodes": episodes, "code_version": CODE_VERSION})
+        mine, added = append_rows(path, rows, EVALUATION_KEYS)
     if gif is not None:
         from ncactl.animation import write_gif
 
-        write_gif(spec, nca, gif, int(seeds[0]), max_steps, torch_generator(seed, "eval"), parsed)
-    mine = rows[(rows["condition"] == condition) & (rows["weights"] == weights)]
+        write_gif(spec, nca, gif, int(seeds[0]), max_steps, parsed)
     high = env_info(spec.env.id).success_high
-    return pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
-                          "min": mine["score"].min(), "max": mine["score"].max(),
-                          f"> {high:g}": int((mine["score"] > high).sum())}])
+    summary = pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
+                             "min": mine["score"].min(), "max": mine["score"].max(),
+                             f"> {high:g}": int((mine["score"] > high).sum())}])
+    return summary, added
 
 
-def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: int) -> pd.DataFrame:
-    """Input reach (:func:`ncactl.reach.input_reach`) of a stored run; kept in ``reach.parquet``.
+def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: int) -> tuple[pd.DataFrame, bool]:
+    """Input reach (:func:`ncactl.reach.input_reach`) of a stored run; appended to ``reach.parquet``.
 
     Returns:
-        one row: weights, samples, seed and the reach measures.
+        (one row: weights, samples, seed, code_version and the reach measures; True when it was
+        computed and added now, False when the same row was stored already).
     """
     from ncactl.reach import input_reach
 
     folder = find_run(store, run)
     _, nca = load_controller(folder, weights)
+    path = folder / "reach.parquet"
+    stored = find_rows(path, dict(zip(REACH_KEYS, (weights, samples, seed, CODE_VERSION), strict=True)))
+    if stored is not None:
+        return stored.tail(1), False
     measures = input_reach(nca.stacked(), nca, torch_generator(seed, "reach"), samples=samples)
-    row = pd.DataFrame([{"weights": weights, "samples": samples, "seed": seed, **measures}])
-    return replace_rows(folder / "reach.parquet", row, ["weights", "samples", "seed"]).tail(1)
+    row = pd.DataFrame([{"weights": weights, "samples": samples, "seed": seed, "code_version": CODE_VERSION, **measures}])
+    stored, added = append_rows(path, row, REACH_KEYS)
+    return stored.tail(1), added

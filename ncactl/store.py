@@ -15,6 +15,8 @@ renamed when complete, so a folder that exists is whole.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import io
 import json
@@ -26,6 +28,7 @@ import sys
 import time
 import uuid
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -106,12 +109,90 @@ def pretrain_key(spec: RunSpec, seed: int) -> str:
                       "code": PRETRAIN_CODE_VERSION})
 
 
-def write_parquet(frame: pd.DataFrame, path: Path, schema: pa.Schema | None = None) -> None:
-    """Write a frame to ``path`` through a temporary file and a rename (never half-written)."""
-    table = pa.Table.from_pandas(frame, schema=schema, preserve_index=False)
+def write_parquet(frame: pd.DataFrame | pa.Table, path: Path, schema: pa.Schema | None = None) -> None:
+    """Write a frame (or an Arrow table) to ``path`` through a temporary file and a rename (never
+    half-written)."""
+    table = frame if isinstance(frame, pa.Table) else pa.Table.from_pandas(frame, schema=schema, preserve_index=False)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     pq.write_table(table, tmp)
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def folder_lock(folder: Path) -> Iterator[None]:
+    """An exclusive lock on a folder itself (``flock`` on its descriptor: no lock file is left in a
+    committed run folder), held while its Parquet files are read and extended."""
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(descriptor)  # closing releases the lock
+
+
+def _matching(stored: pd.DataFrame, key: dict[str, Any]) -> pd.Series:
+    """bool over ``stored``'s rows: those whose key columns equal ``key`` (a missing column or a
+    null never matches)."""
+    same = pd.Series(True, index=stored.index)
+    for column, value in key.items():
+        same &= (stored[column] == value) if column in stored else False
+    return same
+
+
+def find_rows(path: Path, key: dict[str, Any]) -> pd.DataFrame | None:
+    """The rows of the Parquet file at ``path`` whose key columns equal ``key``, or None."""
+    if not path.is_file():
+        return None
+    try:
+        stored = pq.read_table(path).to_pandas()
+    except (OSError, pa.ArrowException) as error:
+        raise StoreError(f"{path} is unreadable: {error}") from None
+    same = _matching(stored, key)
+    return stored[same].reset_index(drop=True) if same.any() else None
+
+
+def append_rows(path: Path, rows: pd.DataFrame, keys: list[str]) -> tuple[pd.DataFrame, bool]:
+    """Add one keyed group of rows to the Parquet file at ``path``; stored rows are never replaced.
+
+    ``rows`` hold one value per key column (everything that defines the evaluation they come from).
+    When the file already holds rows with the same keys, nothing is written (the same evaluation is
+    not stored twice) and those rows are returned. Stored rows from before a key column existed
+    have nulls there, so they never match a new key. New columns are added to the file with nulls
+    in the older rows, whose values and types stay as they were.
+
+    Returns:
+        (the stored rows of this key, True when they were added now).
+    """
+    key = {column: rows[column].iloc[0] for column in keys}
+    with folder_lock(path.parent):
+        stored = find_rows(path, key)
+        if stored is not None:
+            return stored, False
+        table = pa.Table.from_pandas(rows, preserve_index=False)
+        if path.is_file():
+            table = pa.concat_tables([pq.read_table(path), table], promote_options="permissive")
+        write_parquet(table.replace_schema_metadata(None), path)
+    return rows, True
+
+
+def ensure_writable_file(path: Path) -> None:
+    """Create the folder of ``path`` and check that a file can be written there; StoreError if not
+    (before any work is done for it)."""
+    path = Path(path)
+    if path.is_dir():
+        raise StoreError(f"{path} is a folder, not a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe_writable(path.parent)
+    except OSError as error:
+        raise StoreError(f"cannot write {path}: {error.strerror or error}") from None
+
+
+def probe_writable(folder: Path) -> None:
+    """Write and remove a dot-named file in ``folder``; OSError when the folder is not writable."""
+    probe = folder / f".probe-{uuid.uuid4().hex}"
+    probe.write_text("ok")
+    probe.unlink()
 
 
 def temporary_sibling(final: Path, kind: str = "tmp") -> Path:
@@ -185,9 +266,7 @@ class Store:
         try:
             for folder in (self.runs, self.cache, self.locks):
                 folder.mkdir(parents=True, exist_ok=True)
-            probe = self.locks / f".probe-{uuid.uuid4().hex}"
-            probe.write_text("ok")
-            probe.unlink()
+            probe_writable(self.locks)
         except OSError as error:
             raise StoreError(f"results directory {self.root} is not writable: {error.strerror}") from None
 

@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from typer.testing import CliRunner
 from ncactl.cli import app
 from ncactl.protocol import expand, run_jobs
 from ncactl.specs import deep_merge, load_experiments
-from ncactl.store import Store
+from ncactl.store import CODE_VERSION, Store
 from tests.test_protocol import CHILD_ENV, NCACTL, TINY_FILE, run_ncactl
 
 SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 40}}})
@@ -213,6 +214,50 @@ def test_evaluate_on_a_corrupt_run_folder_exits_2_and_changes_nothing(slow_file:
     (folder / "manifest.json").write_text("{ broken")
     result = CliRunner().invoke(app, ["evaluate", str(folder), "--results", str(store.root)])
     assert result.exit_code == 2 and "corrupt" in result.output
+
+
+COMMITTED_RUN = Path(__file__).resolve().parent.parent / "results/runs/experiment=table3/variant=implicit/seed=3"
+
+
+def test_evaluate_and_reach_on_a_copy_of_a_committed_run_keep_every_earlier_row(tmp_path: Path) -> None:
+    """Issue 23, defect 2: ``evaluate --weights best --episodes 3`` replaced the 20 committed episodes
+    behind a README figure, and every ``reach`` call added a row."""
+    if not (COMMITTED_RUN / "robustness.parquet").is_file():
+        pytest.skip(f"{COMMITTED_RUN} (the committed run of issue 23) is not in this checkout")
+    folder = tmp_path / "seed=3"
+    shutil.copytree(COMMITTED_RUN, folder)
+    before = {name: pq.read_table(folder / name).to_pandas() for name in ("robustness.parquet", "reach.parquet")}
+    runner = CliRunner()
+
+    def invoke(*args: str) -> None:
+        result = runner.invoke(app, [*args, str(folder), "--results", str(tmp_path / "results")])
+        assert result.exit_code == 0, result.output
+
+    def rows(name: str) -> pd.DataFrame:
+        return pq.read_table(folder / name).to_pandas()
+
+    def assert_earlier_rows_in_place(name: str) -> None:
+        now = rows(name)
+        old = before[name]
+        pd.testing.assert_frame_equal(now.iloc[:len(old)][list(old.columns)], old, check_dtype=False)
+
+    evaluation = ("evaluate", "--weights", "best", "--episodes", "3", "--max-steps", "30")
+    invoke(*evaluation)
+    assert len(rows("robustness.parquet")) == len(before["robustness.parquet"]) + 3
+    assert_earlier_rows_in_place("robustness.parquet")
+    invoke(*evaluation)  # the same evaluation again: stored already, nothing added
+    invoke("evaluate", "--weights", "best", "--episodes", "5", "--max-steps", "30")
+    invoke("evaluate", "--weights", "best", "--episodes", "3", "--max-steps", "40")
+    added = rows("robustness.parquet").iloc[len(before["robustness.parquet"]):]
+    assert added.groupby(["episodes", "max_steps"]).size().to_dict() == {(3, 30): 3, (3, 40): 3, (5, 30): 5}
+    assert set(added["code_version"]) == {CODE_VERSION}
+    assert_earlier_rows_in_place("robustness.parquet")
+
+    for _ in range(2):
+        invoke("criticality", "reach", "--weights", "best", "--samples", "32")
+    assert len(rows("reach.parquet")) == len(before["reach.parquet"]) + 1
+    assert_earlier_rows_in_place("reach.parquet")
+    assert rows("reach.parquet")["code_version"].iloc[-1] == CODE_VERSION
 
 
 def test_ray_backend_gives_the_same_metrics_as_the_local_pool(slow_file: Path, tmp_path: Path) -> None:
