@@ -513,7 +513,8 @@ def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
 # ---------------------------------------------------------------------- MLflow mirror
 
 def mirror_to_mlflow(store: Store, uri: str | None = None) -> int:
-    """Bring the MLflow mirror level with the Parquet store; return the number of runs added.
+    """Bring the MLflow mirror level with the Parquet store; return the number of runs written
+    (added, or repaired: see ``_mirror``).
 
     One process does this (never the workers): SQLite stores race under concurrent migration.
     When the tracking store is unavailable or locked, warn and return; a later call catches up.
@@ -529,13 +530,24 @@ def mirror_to_mlflow(store: Store, uri: str | None = None) -> int:
         return 0
 
 
+MIRRORED_TAG = "ncactl.mirrored"
+"""Set last on a complete MLflow run, to the ``finished`` time of the stored run it mirrors: a run
+without it (a sync stopped mid-run) or with another time (the job was rerun) is rewritten."""
+
+
 def _mirror(store: Store, uri: str) -> int:
-    """Add every stored run that the MLflow store lacks (one process at a time: see the lock)."""
-    from mlflow.entities import Metric, Param, RunTag
+    """Add every stored run that the MLflow store lacks, or holds only partly or stale; return how
+    many were written (one process at a time: see the lock).
+
+    Per run the mirror is a transaction: a run counts as mirrored only once its last write (the
+    :data:`MIRRORED_TAG`) landed; any other MLflow run with its run id (left RUNNING by a stopped
+    sync, mirroring an earlier rerun of the job, or a duplicate) is deleted and the run written
+    again from Parquet.
+    """
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
-    added = 0
+    written = 0
     folders = [(scaled, folder) for scaled in store.scales() for folder in scaled.run_folders()]
     for scaled, folder in folders:
         manifest = scaled.manifest(folder)
@@ -544,23 +556,35 @@ def _mirror(store: Store, uri: str) -> int:
         name = f"ncactl/{manifest['experiment']}{scale_suffix(scaled.scale)}"
         experiment = client.get_experiment_by_name(name)
         experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
-        existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'", max_results=1)
-        if existing:
-            continue
-        data = read_run(folder)
-        run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
-        tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
-        params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
-        metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
-                   for row in data["metrics"].itertuples() if pd.notna(row.value)]
-        for key, value in (manifest.get("summary") or {}).items():
-            if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
-                metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
-        client.log_batch(run.info.run_id, tags=tags)
-        for start in range(0, len(params), 100):
-            client.log_batch(run.info.run_id, params=params[start:start + 100])
-        for start in range(0, len(metrics), 1000):
-            client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
-        client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
-        added += 1
-    return added
+        version = repr(manifest.get("finished"))
+        existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'")
+        complete = [run for run in existing if run.data.tags.get(MIRRORED_TAG) == version]
+        for run in existing:
+            if not complete or run.info.run_id != complete[0].info.run_id:
+                client.delete_run(run.info.run_id)  # partial, stale or a duplicate: never left beside the real one
+        if not complete:
+            _write_mlflow_run(client, experiment_id, folder, manifest, version)
+            written += 1
+    return written
+
+
+def _write_mlflow_run(client, experiment_id: str, folder: Path, manifest: dict, version: str) -> None:
+    """One MLflow run from one run folder: tags, params, metrics, status, and the completion tag last."""
+    from mlflow.entities import Metric, Param, RunTag
+
+    data = read_run(folder)
+    run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
+    tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
+    params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
+    metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
+               for row in data["metrics"].itertuples() if pd.notna(row.value)]
+    for key, value in (manifest.get("summary") or {}).items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
+            metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
+    client.log_batch(run.info.run_id, tags=tags)
+    for start in range(0, len(params), 100):
+        client.log_batch(run.info.run_id, params=params[start:start + 100])
+    for start in range(0, len(metrics), 1000):
+        client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
+    client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
+    client.set_tag(run.info.run_id, MIRRORED_TAG, version)

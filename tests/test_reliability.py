@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 from ncactl.cli import app
 from ncactl.protocol import expand, run_jobs
 from ncactl.specs import deep_merge, load_experiments
-from ncactl.store import CODE_VERSION, Store
+from ncactl.store import CODE_VERSION, Store, mirror_to_mlflow
 from tests.test_protocol import CHILD_ENV, NCACTL, TINY_FILE, run_ncactl
 
 SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 40}}})
@@ -214,6 +214,54 @@ def test_evaluate_on_a_corrupt_run_folder_exits_2_and_changes_nothing(slow_file:
     (folder / "manifest.json").write_text("{ broken")
     result = CliRunner().invoke(app, ["evaluate", str(folder), "--results", str(store.root)])
     assert result.exit_code == 2 and "corrupt" in result.output
+
+
+def test_an_interrupted_mlflow_sync_is_repaired_by_the_next(slow_file: Path, tmp_path: Path, monkeypatch) -> None:
+    """Issue 23, defect 4: a stopped mirror left a run RUNNING with part of its metrics, forever."""
+    from mlflow.tracking import MlflowClient
+
+    results = tmp_path / "results"
+    store = Store(results, "smoke")
+    jobs = expand(load_experiments(slow_file), ["table3"], scale="smoke")
+    run_jobs(jobs, store)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    real_log_batch = MlflowClient.log_batch
+
+    def stopped_mid_run(self, run_id, metrics=(), *args, **kwargs):
+        if metrics:  # the first metrics batch lands half, then the sync dies
+            real_log_batch(self, run_id, metrics=metrics[:len(metrics) // 2])
+            raise ConnectionError("sync stopped mid-run")
+        return real_log_batch(self, run_id, metrics, *args, **kwargs)
+
+    monkeypatch.setattr(MlflowClient, "log_batch", stopped_mid_run)
+    with pytest.warns(UserWarning, match="MLflow mirror not updated"):
+        assert mirror_to_mlflow(store, uri) == 0
+    monkeypatch.setattr(MlflowClient, "log_batch", real_log_batch)
+    client = MlflowClient(tracking_uri=uri)
+
+    def active_runs():
+        return client.search_runs([e.experiment_id for e in client.search_experiments()])
+
+    broken = active_runs()
+    assert [run.info.status for run in broken] == ["RUNNING"]  # the defect as it was seen
+    expected = {}  # per stored run: how many td_loss points its metrics.parquet holds
+    for folder in store.run_folders():
+        metrics = pq.read_table(folder / "metrics.parquet").to_pandas()
+        expected[store.manifest(folder)["run_id"]] = int((metrics["key"] == "train/td_loss").sum())
+    assert len(client.get_metric_history(broken[0].info.run_id, "train/td_loss")) < expected[broken[0].data.tags["run_id"]]
+
+    result = CliRunner().invoke(app, ["sync", "--results", str(results), "--mlflow-uri", uri])
+    assert result.exit_code == 0 and "2 runs mirrored" in result.output, result.output
+    repaired = active_runs()
+    assert sorted(run.data.tags["run_id"] for run in repaired) == sorted(expected)  # one run per job
+    assert {run.info.status for run in repaired} == {"FINISHED"}
+    for run in repaired:
+        assert len(client.get_metric_history(run.info.run_id, "train/td_loss")) == expected[run.data.tags["run_id"]]
+    assert mirror_to_mlflow(store, uri) == 0  # level now
+
+    run_jobs(jobs[:1], store, force=True)  # a rerun of a job (same run id) replaces its mirror too
+    assert mirror_to_mlflow(store, uri) == 1
+    assert len(active_runs()) == 2
 
 
 COMMITTED_RUN = Path(__file__).resolve().parent.parent / "results/runs/experiment=table3/variant=implicit/seed=3"
