@@ -234,9 +234,13 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
            mlflow_uri: MlflowOpt = None) -> None:
     """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store."""
     from ncactl.report_command import build_report
+    from ncactl.store import ensure_writable_folder
 
+    store = Store(results, scale)
     try:
-        path, problems = build_report(Store(results, scale), load_experiments(experiments), out, scale)
+        out = out or store.runs.parent / "report"  # <results>/report at scale full
+        ensure_writable_folder(out, f"report folder {out} is not writable")
+        path, problems = build_report(store, load_experiments(experiments), out, scale)
     except (SpecError, StoreError) as error:
         fail(str(error))
     for problem in problems:
@@ -250,9 +254,20 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
 
 @app.command()
 def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) -> None:
-    """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable)."""
-    from ncactl.store import mirror_to_mlflow
+    """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable).
 
+    Runs missing from MLflow are added; a run that a stopped sync left partial (or that mirrors an
+    earlier rerun of its job) is deleted and written again.
+    """
+    from ncactl.store import ensure_writable_folder, mirror_to_mlflow
+
+    if not results.is_dir():
+        fail(f"no results directory {results}")
+    if mlflow_uri is None:  # the default mirror lives in the results directory
+        try:
+            ensure_writable_folder(results, f"results directory {results} is not writable (the MLflow mirror lives there)")
+        except StoreError as error:
+            fail(str(error))
     added = mirror_to_mlflow(Store(results), mlflow_uri)
     console.print(f"{added} runs mirrored to MLflow")
 

@@ -177,22 +177,22 @@ def append_rows(path: Path, rows: pd.DataFrame, keys: list[str]) -> tuple[pd.Dat
 
 def ensure_writable_file(path: Path) -> None:
     """Create the folder of ``path`` and check that a file can be written there; StoreError if not
-    (before any work is done for it)."""
+    (called before any work is done for it)."""
     path = Path(path)
     if path.is_dir():
         raise StoreError(f"{path} is a folder, not a file name")
+    ensure_writable_folder(path.parent, f"cannot write {path}")
+
+
+def ensure_writable_folder(folder: Path, what: str | None = None) -> None:
+    """Create ``folder`` and write and remove a dot-named probe file in it; StoreError if it cannot."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        probe_writable(path.parent)
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".probe-{uuid.uuid4().hex}"
+        probe.write_text("ok")
+        probe.unlink()
     except OSError as error:
-        raise StoreError(f"cannot write {path}: {error.strerror or error}") from None
-
-
-def probe_writable(folder: Path) -> None:
-    """Write and remove a dot-named file in ``folder``; OSError when the folder is not writable."""
-    probe = folder / f".probe-{uuid.uuid4().hex}"
-    probe.write_text("ok")
-    probe.unlink()
+        raise StoreError(f"{what or f'{folder} is not writable'}: {error.strerror or error}") from None
 
 
 def temporary_sibling(final: Path, kind: str = "tmp") -> Path:
@@ -263,12 +263,8 @@ class Store:
 
     def ensure_writable(self) -> None:
         """Create the store's folders; StoreError when the directory cannot be written."""
-        try:
-            for folder in (self.runs, self.cache, self.locks):
-                folder.mkdir(parents=True, exist_ok=True)
-            probe_writable(self.locks)
-        except OSError as error:
-            raise StoreError(f"results directory {self.root} is not writable: {error.strerror}") from None
+        for folder in (self.runs, self.cache, self.locks):
+            ensure_writable_folder(folder, f"results directory {self.root} is not writable")
 
     # ------------------------------------------------------------------ run folders
 

@@ -212,6 +212,62 @@ def test_evaluate_conditions_store_rows_and_gif(tiny_file: Path, tmp_path: Path)
     assert gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
 
 
+@pytest.fixture
+def trained_run(tiny_file: Path, tmp_path: Path) -> Path:
+    """One finished tiny run folder (table3 / implicit, seed 0, scale smoke)."""
+    store = Store(tmp_path / "results", "smoke")
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", variants=["implicit"]), store)
+    return store.run_folders()[0]
+
+
+@pytest.mark.parametrize("args, choices", [
+    (["evaluate", "{run}", "--weights", "bogus"], ["final", "best"]),
+    (["criticality", "reach", "{run}", "--weights", "bogus"], ["final", "best"]),
+    (["evaluate", "{run}", "--condition", "bogus"], ["clean", "noisy-update", "damage", "delete-input"]),
+    (["evaluate", "{run}", "--condition", "delete-input:7"], ["0..3"]),
+    (["train", "table3", "--backend", "bogus"], ["local", "ray"]),
+    (["train", "table3", "--scale", "bogus"], ["full", "smoke"]),
+    (["train", "table3", "--variant", "bogus"], ["standard", "implicit"]),
+    (["train", "bogus"], ["table3", "table2"]),
+    (["ablate", "--backend", "bogus"], ["local", "ray"]),
+    (["report", "--scale", "bogus", "--no-sync-mlflow"], ["full", "smoke"]),
+], ids=["evaluate-weights", "reach-weights", "evaluate-condition", "evaluate-delete-input", "train-backend",
+        "train-scale", "train-variant", "train-experiment", "ablate-backend", "report-scale"])
+def test_every_enumerated_option_rejects_an_unknown_value_with_exit_2_and_the_choices(
+        tiny_file: Path, trained_run: Path, tmp_path: Path, args: list[str], choices: list[str]) -> None:
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in trained_run.iterdir())
+    args = [a.replace("{run}", str(trained_run)) for a in args]
+    if args[0] in ("train", "ablate", "report"):
+        args += ["--experiments", str(tiny_file)]
+    result = CliRunner().invoke(app, [*args, "--results", str(tmp_path / "results")])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and all(choice in result.output for choice in choices), result.output
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in trained_run.iterdir()) == before
+
+
+@pytest.mark.parametrize("args", [
+    ["train", "table3"], ["pretrain", "table3"], ["ablate"], ["report", "--no-sync-mlflow"], ["report"], ["sync"],
+    ["criticality", "ising", "--size", "8", "--temperatures", "2.0", "--equilibration", "0", "--record", "10"],
+], ids=lambda args: "-".join(args[:2]))
+@pytest.mark.parametrize("results", ["/proc", "/proc/ncactl-results"])
+def test_results_under_proc_exit_2_before_any_work(tiny_file: Path, args: list[str], results: str) -> None:
+    extra = ["--experiments", str(tiny_file)] if args[0] in ("train", "pretrain", "ablate", "report") else []
+    result = CliRunner().invoke(app, [*args, *extra, "--results", results])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    assert "not writable" in result.output or "no results directory" in result.output, result.output
+
+
+@pytest.mark.parametrize("gif", ["/proc/episode.gif", "/proc/ncactl/episode.gif", "{run}"])
+def test_an_unwritable_gif_path_exits_2_before_any_episode_runs(trained_run: Path, gif: str) -> None:
+    result = CliRunner().invoke(app, ["evaluate", str(trained_run), "--gif", gif.replace("{run}", str(trained_run)),
+                                      "--episodes", "1", "--max-steps", "5"])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    assert "episode.gif" in result.output or "is a folder" in result.output, result.output
+    assert not (trained_run / "robustness.parquet").exists()  # no episode ran
+
+
 def test_help_lists_every_command() -> None:
     result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120"})
     for command in ("pretrain", "train", "evaluate", "ablate", "report", "criticality"):
