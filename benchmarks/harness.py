@@ -206,26 +206,14 @@ def table(rows: list[Result], title: str) -> str:
 
 def machine_info() -> dict[str, Any]:
     """CPU model, cores, torch version and threads, date: the ``_machine`` block of latest.json."""
-    model = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    flags = ""
-    try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
-    except (OSError, StopIteration):
-        pass
-    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f" {f}" in flags]
+    from ncactl import machine
+
     return {
-        "cpu": model, "cores": os.cpu_count(), "isa": isa, "torch": torch.__version__,
+        "cpu": machine.cpu_model(), "cores": os.cpu_count(), "isa": machine.isa_flags(), "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "python": platform.python_version(), "platform": platform.platform(),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(), "kernels": machine.kernel_settings(),
     }
 
 

@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 import torch
 
 from ncactl import interrupts, records
+from ncactl.machine import machine_info
 from ncactl.specs import Experiments, RunSpec
 from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
@@ -104,7 +105,7 @@ def ensure_pretrained(job: Job, store: Store, progress: records.Progress) -> Pat
             result = pretrain(job.spec, job.seed, inner.logger("pretrain"), progress)
             info = {"final_xi": result.final_xi, "final_loss": result.final_loss, "succeeded": result.succeeded,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,
-                    "method": job.spec.pretrain.method}
+                    "method": job.spec.pretrain.method, "machine": machine_info()}
             cached = store.commit_pretrain(key, _tensor_bytes(result.state), inner.metrics_frame(), info)
     return cached
 
@@ -187,14 +188,14 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
             if spec.nca.network == "nca":  # the mlp control has no lattice to show
                 recorder.tables["lattice"] = final_lattice(spec, job.seed, result.best_state)
         store.commit_run(spec, job.seed, recorder, status="done", started=started,
-                         model=_tensor_bytes(model), summary=summary)
+                         model=_tensor_bytes(model), summary=summary, machine=machine_info())
         return Outcome(job.name, "done", wall_s=time.time() - started)
     except Exception as error:  # a job's failure is stored, never allowed to stop the protocol
         _raise_if_interrupted(error)
         reason = f"{type(error).__name__}: {error}"
         detail = traceback.format_exc(limit=3)
         store.commit_run(spec, job.seed, recorder, status="failed", reason=reason, started=started,
-                         summary={"traceback": detail, **run_summary(spec, [], [], {})})
+                         summary={"traceback": detail, **run_summary(spec, [], [], {})}, machine=machine_info())
         return Outcome(job.name, "failed", reason, time.time() - started)
 
 

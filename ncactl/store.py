@@ -300,8 +300,13 @@ class Store:
 
     def commit_run(self, spec: RunSpec, seed: int, recorder: RunRecorder, *, status: str,
                    reason: str = "", started: float, model: bytes | None = None,
-                   summary: dict | None = None, command: list[str] | None = None) -> Path:
-        """Write a complete run folder atomically and return its path."""
+                   summary: dict | None = None, command: list[str] | None = None,
+                   machine: dict | None = None) -> Path:
+        """Write a complete run folder atomically and return its path.
+
+        ``machine``: where the numbers were computed (``ncactl.machine.machine_info``: CPU model,
+        instruction sets, torch's CPU capability, threads, forced kernels).
+        """
         final = self.run_dir(spec.experiment, spec.variant, seed)
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = temporary_sibling(final)
@@ -317,7 +322,8 @@ class Store:
             "run_id": run_id(spec, seed), "experiment": spec.experiment, "variant": spec.variant,
             "seed": seed, "scale": self.scale, "training_key": training_key(spec, seed),
             "git_commit": git_commit(), "code_version": CODE_VERSION,
-            "versions": dict(package_versions()), "command": command if command is not None else sys.argv,
+            "versions": dict(package_versions()), "machine": machine or {},
+            "command": command if command is not None else sys.argv,
             "started": started, "finished": time.time(), "wall_s": time.time() - started,
             "status": status, "reason": reason, "summary": summary or {},
         }

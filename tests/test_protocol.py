@@ -12,6 +12,7 @@ import mlflow
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+import torch
 import yaml
 from typer.testing import CliRunner
 
@@ -83,6 +84,9 @@ def test_run_folders_are_complete_and_the_tree_reads_as_one_dataset(tiny_file: P
         assert {"spec.json", "manifest.json", "metrics.parquet", "evals.parquet", "model.pt"} <= names
         manifest = json.loads((folder / "manifest.json").read_text())
         assert manifest["status"] == "done" and manifest["git_commit"] and manifest["versions"]["torch"]
+        machine = manifest["machine"]  # which CPU the numbers need (issue 23, defect 5)
+        assert machine["cpu"] and machine["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        assert machine["threads"] == 1 and isinstance(machine["kernels"], dict)
         data = read_run(folder)
         assert set(data["metrics"].columns) == {"stage", "step", "key", "value"}
         assert (data["evals"]["stage"] == "validation").all() and len(data["evals"]) > 0
