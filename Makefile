@@ -10,9 +10,16 @@ WORKERS ?= 2
 # full and smoke: <results>/report; any other scale: its own folder beside its run tree
 REPORT_OUT := $(if $(filter full smoke,$(SCALE)),$(RESULTS)/report,$(RESULTS)/scales/$(SCALE)/report)
 STAMP  := $(VENV)/.installed
+# PORTABLE=1: MKL and oneDNN run their AVX2 code paths (ncactl/machine.py PORTABLE_KERNELS), which
+# gave the same bytes with ATen's AVX2 and AVX-512 kernels: reproducible on any x86-64 CPU with
+# AVX2, at ~1.1-1.2x the CPU time (README, reproducibility). Recorded in every manifest.
+ifeq ($(PORTABLE),1)
+export MKL_CBWR := AVX2
+export ONEDNN_MAX_CPU_ISA := AVX2
+endif
 SMOKE_ISING := --size 16 --equilibration 200 --record 200 --replicas 4 --temperatures 1.9,2.1,2.27,2.5,3.0
 
-.PHONY: install test lint reproduce report bench ising smoke clean
+.PHONY: install test lint reproduce report bench cross-cpu ising smoke clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -47,6 +54,10 @@ report: $(STAMP)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run
+
+# do forced CPU kernels change a short training's bytes, at what cost? (README, reproducibility)
+cross-cpu: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m benchmarks.cross_cpu
 
 clean:
 	rm -rf $(VENV) .pytest_cache
