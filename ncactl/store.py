@@ -15,6 +15,8 @@ renamed when complete, so a folder that exists is whole.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import io
 import json
@@ -26,6 +28,7 @@ import sys
 import time
 import uuid
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -38,9 +41,17 @@ import pyarrow.parquet as pq
 
 from ncactl.specs import RunSpec, flatten, spec_hash
 
-CODE_VERSION = "0.2.0"
+CODE_VERSION = "0.3.0"
 """Bumped whenever a change alters results; part of every run id (not the git commit, so
-unrelated commits do not invalidate finished runs; the commit is recorded in the manifest)."""
+unrelated commits do not invalidate finished runs; the commit is recorded in the manifest).
+0.3.0: every evaluation episode draws its lattice, fire masks and conditions from its own
+seed's stream (validation curves, ES fitness and evaluations changed). ``tests/test_golden.py``
+fails when the numbers of a tiny run change while this stays the same."""
+
+PRETRAIN_CODE_VERSION = "0.2.0"
+"""Part of every pre-training cache key; bumped whenever a change alters pre-trained weights. Kept
+apart from CODE_VERSION so a change to control training or evaluation (0.3.0) leaves the
+committed pre-training cache valid (pre-training is bit for bit what it was at 0.2.0)."""
 
 METRICS_SCHEMA = pa.schema([("stage", pa.string()), ("step", pa.int64()), ("key", pa.string()),
                             ("value", pa.float64())])
@@ -99,15 +110,93 @@ def pretrain_key(spec: RunSpec, seed: int) -> str:
     """Content hash of everything that determines pre-trained weights (not the Q readout)."""
     return spec_hash({"env": spec.env.id, "nca": spec.nca.hash_payload(exclude=set(READOUT_FIELDS)),
                       "pretrain": spec.pretrain.hash_payload(), "seed": seed,
-                      "code": CODE_VERSION})
+                      "code": PRETRAIN_CODE_VERSION})
 
 
-def write_parquet(frame: pd.DataFrame, path: Path, schema: pa.Schema | None = None) -> None:
-    """Write a frame to ``path`` through a temporary file and a rename (never half-written)."""
-    table = pa.Table.from_pandas(frame, schema=schema, preserve_index=False)
+def write_parquet(frame: pd.DataFrame | pa.Table, path: Path, schema: pa.Schema | None = None) -> None:
+    """Write a frame (or an Arrow table) to ``path`` through a temporary file and a rename (never
+    half-written)."""
+    table = frame if isinstance(frame, pa.Table) else pa.Table.from_pandas(frame, schema=schema, preserve_index=False)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     pq.write_table(table, tmp)
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def folder_lock(folder: Path) -> Iterator[None]:
+    """An exclusive lock on a folder itself (``flock`` on its descriptor: no lock file is left in a
+    committed run folder), held while its Parquet files are read and extended."""
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(descriptor)  # closing releases the lock
+
+
+def _matching(stored: pd.DataFrame, key: dict[str, Any]) -> pd.Series:
+    """bool over ``stored``'s rows: those whose key columns equal ``key`` (a missing column or a
+    null never matches)."""
+    same = pd.Series(True, index=stored.index)
+    for column, value in key.items():
+        same &= (stored[column] == value) if column in stored else False
+    return same
+
+
+def find_rows(path: Path, key: dict[str, Any]) -> pd.DataFrame | None:
+    """The rows of the Parquet file at ``path`` whose key columns equal ``key``, or None."""
+    if not path.is_file():
+        return None
+    try:
+        stored = pq.read_table(path).to_pandas()
+    except (OSError, pa.ArrowException) as error:
+        raise StoreError(f"{path} is unreadable: {error}") from None
+    same = _matching(stored, key)
+    return stored[same].reset_index(drop=True) if same.any() else None
+
+
+def append_rows(path: Path, rows: pd.DataFrame, keys: list[str]) -> tuple[pd.DataFrame, bool]:
+    """Add one keyed group of rows to the Parquet file at ``path``; stored rows are never replaced.
+
+    ``rows`` hold one value per key column (everything that defines the evaluation they come from).
+    When the file already holds rows with the same keys, nothing is written (the same evaluation is
+    not stored twice) and those rows are returned. Stored rows from before a key column existed
+    have nulls there, so they never match a new key. New columns are added to the file with nulls
+    in the older rows, whose values and types stay as they were.
+
+    Returns:
+        (the stored rows of this key, True when they were added now).
+    """
+    key = {column: rows[column].iloc[0] for column in keys}
+    with folder_lock(path.parent):
+        stored = find_rows(path, key)
+        if stored is not None:
+            return stored, False
+        table = pa.Table.from_pandas(rows, preserve_index=False)
+        if path.is_file():
+            table = pa.concat_tables([pq.read_table(path), table], promote_options="permissive")
+        write_parquet(table.replace_schema_metadata(None), path)
+    return rows, True
+
+
+def ensure_writable_file(path: Path) -> None:
+    """Create the folder of ``path`` and check that a file can be written there; StoreError if not
+    (called before any work is done for it)."""
+    path = Path(path)
+    if path.is_dir():
+        raise StoreError(f"{path} is a folder, not a file name")
+    ensure_writable_folder(path.parent, f"cannot write {path}")
+
+
+def ensure_writable_folder(folder: Path, what: str | None = None) -> None:
+    """Create ``folder`` and write and remove a dot-named probe file in it; StoreError if it cannot."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".probe-{uuid.uuid4().hex}"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise StoreError(f"{what or f'{folder} is not writable'}: {error.strerror or error}") from None
 
 
 def temporary_sibling(final: Path, kind: str = "tmp") -> Path:
@@ -178,14 +267,8 @@ class Store:
 
     def ensure_writable(self) -> None:
         """Create the store's folders; StoreError when the directory cannot be written."""
-        try:
-            for folder in (self.runs, self.cache, self.locks):
-                folder.mkdir(parents=True, exist_ok=True)
-            probe = self.locks / f".probe-{uuid.uuid4().hex}"
-            probe.write_text("ok")
-            probe.unlink()
-        except OSError as error:
-            raise StoreError(f"results directory {self.root} is not writable: {error.strerror}") from None
+        for folder in (self.runs, self.cache, self.locks):
+            ensure_writable_folder(folder, f"results directory {self.root} is not writable")
 
     # ------------------------------------------------------------------ run folders
 
@@ -199,11 +282,18 @@ class Store:
         except (OSError, ValueError):
             return None
 
-    def is_done(self, spec: RunSpec, seed: int) -> bool:
-        """True when this exact job (same run id) finished, done or failed, earlier."""
+    def stored_status(self, spec: RunSpec, seed: int) -> str | None:
+        """"done" or "failed" when this exact job (same run id) was stored earlier, else None."""
         manifest = self.manifest(self.run_dir(spec.experiment, spec.variant, seed))
-        return bool(manifest) and manifest.get("run_id") == run_id(spec, seed) and \
-            manifest.get("status") in ("done", "failed")
+        if not manifest or manifest.get("run_id") != run_id(spec, seed):
+            return None
+        return manifest.get("status") if manifest.get("status") in ("done", "failed") else None
+
+    def is_done(self, spec: RunSpec, seed: int, *, count_failed: bool = False) -> bool:
+        """True when this exact job (same run id) finished earlier as done; a failed run counts
+        only with ``count_failed`` (``--skip-failed``): by default a rerun retries it."""
+        status = self.stored_status(spec, seed)
+        return status == "done" or (count_failed and status == "failed")
 
     def job_lock(self, spec: RunSpec, seed: int) -> filelock.FileLock:
         """A lock that keeps two processes from running the same job."""
@@ -214,8 +304,13 @@ class Store:
 
     def commit_run(self, spec: RunSpec, seed: int, recorder: RunRecorder, *, status: str,
                    reason: str = "", started: float, model: bytes | None = None,
-                   summary: dict | None = None, command: list[str] | None = None) -> Path:
-        """Write a complete run folder atomically and return its path."""
+                   summary: dict | None = None, command: list[str] | None = None,
+                   machine: dict | None = None) -> Path:
+        """Write a complete run folder atomically and return its path.
+
+        ``machine``: where the numbers were computed (``ncactl.machine.machine_info``: CPU model,
+        instruction sets, torch's CPU capability, threads, forced kernels).
+        """
         final = self.run_dir(spec.experiment, spec.variant, seed)
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = temporary_sibling(final)
@@ -231,7 +326,8 @@ class Store:
             "run_id": run_id(spec, seed), "experiment": spec.experiment, "variant": spec.variant,
             "seed": seed, "scale": self.scale, "training_key": training_key(spec, seed),
             "git_commit": git_commit(), "code_version": CODE_VERSION,
-            "versions": dict(package_versions()), "command": command if command is not None else sys.argv,
+            "versions": dict(package_versions()), "machine": machine or {},
+            "command": command if command is not None else sys.argv,
             "started": started, "finished": time.time(), "wall_s": time.time() - started,
             "status": status, "reason": reason, "summary": summary or {},
         }
@@ -423,7 +519,8 @@ def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
 # ---------------------------------------------------------------------- MLflow mirror
 
 def mirror_to_mlflow(store: Store, uri: str | None = None) -> int:
-    """Bring the MLflow mirror level with the Parquet store; return the number of runs added.
+    """Bring the MLflow mirror level with the Parquet store; return the number of runs written
+    (added, or repaired: see ``_mirror``).
 
     One process does this (never the workers): SQLite stores race under concurrent migration.
     When the tracking store is unavailable or locked, warn and return; a later call catches up.
@@ -439,13 +536,24 @@ def mirror_to_mlflow(store: Store, uri: str | None = None) -> int:
         return 0
 
 
+MIRRORED_TAG = "ncactl.mirrored"
+"""Set last on a complete MLflow run, to the ``finished`` time of the stored run it mirrors: a run
+without it (a sync stopped mid-run) or with another time (the job was rerun) is rewritten."""
+
+
 def _mirror(store: Store, uri: str) -> int:
-    """Add every stored run that the MLflow store lacks (one process at a time: see the lock)."""
-    from mlflow.entities import Metric, Param, RunTag
+    """Add every stored run that the MLflow store lacks, or holds only partly or stale; return how
+    many were written (one process at a time: see the lock).
+
+    Per run the mirror is a transaction: a run counts as mirrored only once its last write (the
+    :data:`MIRRORED_TAG`) landed; any other MLflow run with its run id (left RUNNING by a stopped
+    sync, mirroring an earlier rerun of the job, or a duplicate) is deleted and the run written
+    again from Parquet.
+    """
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
-    added = 0
+    written = 0
     folders = [(scaled, folder) for scaled in store.scales() for folder in scaled.run_folders()]
     for scaled, folder in folders:
         manifest = scaled.manifest(folder)
@@ -454,23 +562,35 @@ def _mirror(store: Store, uri: str) -> int:
         name = f"ncactl/{manifest['experiment']}{scale_suffix(scaled.scale)}"
         experiment = client.get_experiment_by_name(name)
         experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
-        existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'", max_results=1)
-        if existing:
-            continue
-        data = read_run(folder)
-        run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
-        tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
-        params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
-        metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
-                   for row in data["metrics"].itertuples() if pd.notna(row.value)]
-        for key, value in (manifest.get("summary") or {}).items():
-            if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
-                metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
-        client.log_batch(run.info.run_id, tags=tags)
-        for start in range(0, len(params), 100):
-            client.log_batch(run.info.run_id, params=params[start:start + 100])
-        for start in range(0, len(metrics), 1000):
-            client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
-        client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
-        added += 1
-    return added
+        version = repr(manifest.get("finished"))
+        existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'")
+        complete = [run for run in existing if run.data.tags.get(MIRRORED_TAG) == version]
+        for run in existing:
+            if not complete or run.info.run_id != complete[0].info.run_id:
+                client.delete_run(run.info.run_id)  # partial, stale or a duplicate: never left beside the real one
+        if not complete:
+            _write_mlflow_run(client, experiment_id, folder, manifest, version)
+            written += 1
+    return written
+
+
+def _write_mlflow_run(client, experiment_id: str, folder: Path, manifest: dict, version: str) -> None:
+    """One MLflow run from one run folder: tags, params, metrics, status, and the completion tag last."""
+    from mlflow.entities import Metric, Param, RunTag
+
+    data = read_run(folder)
+    run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
+    tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
+    params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
+    metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
+               for row in data["metrics"].itertuples() if pd.notna(row.value)]
+    for key, value in (manifest.get("summary") or {}).items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
+            metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
+    client.log_batch(run.info.run_id, tags=tags)
+    for start in range(0, len(params), 100):
+        client.log_batch(run.info.run_id, params=params[start:start + 100])
+    for start in range(0, len(metrics), 1000):
+        client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
+    client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
+    client.set_tag(run.info.run_id, MIRRORED_TAG, version)

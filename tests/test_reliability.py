@@ -1,10 +1,13 @@
-"""Faults injected for real: SIGKILL mid-protocol, concurrent invocations, corrupt files, determinism."""
+"""Faults injected for real: SIGKILL, SIGINT and SIGTERM mid-protocol, stored failures, concurrent
+invocations, corrupt files, determinism."""
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,7 +24,7 @@ from typer.testing import CliRunner
 from ncactl.cli import app
 from ncactl.protocol import expand, run_jobs
 from ncactl.specs import deep_merge, load_experiments
-from ncactl.store import Store
+from ncactl.store import CODE_VERSION, Store, mirror_to_mlflow
 from tests.test_protocol import CHILD_ENV, NCACTL, TINY_FILE, run_ncactl
 
 SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 40}}})
@@ -84,6 +87,80 @@ def test_sigkill_mid_protocol_then_resume_runs_only_the_missing_jobs(slow_file: 
             pq.read_table(folder / name)
 
 
+@pytest.mark.parametrize("signum, workers, whole_group", [(signal.SIGINT, 2, True), (signal.SIGTERM, 1, False)],
+                         ids=["ctrl-c-with-2-workers", "sigterm-serial"])
+def test_a_signal_mid_protocol_stores_no_failure_and_the_rerun_runs_exactly_the_missing_jobs(
+        slow_file: Path, tmp_path: Path, signum: int, workers: int, whole_group: bool) -> None:
+    """Issue 23, defect 1: a Ctrl-C stored bogus failures that no rerun retried. A terminal's Ctrl-C
+    reaches the whole process group (workers too); a SIGTERM from a supervisor, the parent only."""
+    results = tmp_path / "results"
+    args = ("train", "table2", "--experiments", str(slow_file), "--results", str(results), "--no-mlflow",
+            "--quiet", "--workers", str(workers))
+    process = _start(*args)
+    store = Store(results)
+    deadline = time.time() + 240
+    while not store.run_folders() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    at_signal = len(store.run_folders())
+    (os.killpg if whole_group else os.kill)(process.pid, signum)
+    sent = time.time()
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert time.time() - sent < 30, "queued jobs must not start after the signal"  # a job takes ~5 s here
+    assert "Traceback" not in stderr
+    match = re.search(r"interrupted: (\d+) done, (\d+) not started", stderr)
+    assert match, stderr
+    stored = store.run_folders()
+    assert 1 <= at_signal <= len(stored) <= at_signal + workers < JOBS + workers
+    assert [store.manifest(f)["status"] for f in stored] == ["done"] * len(stored)  # no bogus failures
+    assert (int(match[1]), int(match[2])) == (len(stored), JOBS - len(stored))
+    leftovers = [*store.runs.rglob(".tmp-*"), *store.runs.rglob(".trash-*"), *store.cache.glob(".tmp-*")]
+    assert not leftovers
+    resumed = run_ncactl(*args, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    done, skipped, _ = _counts(resumed.stderr)  # and none failed
+    assert (done, skipped) == (JOBS - len(stored), len(stored))
+    assert [store.manifest(f)["status"] for f in store.run_folders()] == ["done"] * JOBS
+
+
+def test_a_stored_failure_is_retried_unless_skip_failed(slow_file: Path, tmp_path: Path) -> None:
+    """Issue 23, defect 1: ``is_done`` counted failed runs as done, so a bogus failure stayed forever."""
+    results = tmp_path / "results"
+    args = ("train", "table3", "--experiments", str(slow_file), "--results", str(results), "--seed", "0",
+            "--no-mlflow", "--quiet")
+    first = CliRunner().invoke(app, list(args))
+    assert first.exit_code == 0, first.output
+    store = Store(results)
+    folder = store.run_dir("table3", "implicit", 0)
+    manifest, evals = store.manifest(folder), _frame_hash(folder / "evals.parquet")
+    bogus = {**manifest, "status": "failed", "reason": "AttributeError: partially initialized module"}
+    (folder / "manifest.json").write_text(json.dumps(bogus))  # what a Ctrl-C used to leave
+    skipped = CliRunner().invoke(app, [*args, "--skip-failed"])
+    assert skipped.exit_code == 0 and "0 done" in skipped.output and "2 already done" in skipped.output
+    assert store.manifest(folder)["status"] == "failed"
+    retried = CliRunner().invoke(app, list(args))
+    assert retried.exit_code == 0, retried.output
+    assert "1 done" in retried.output and "1 already done" in retried.output
+    assert store.manifest(folder)["status"] == "done" and store.manifest(folder)["finished"] > manifest["finished"]
+    assert _frame_hash(folder / "evals.parquet") == evals  # the retry reproduces the run
+
+
+def test_a_diverging_job_is_retried_and_says_it_failed_again(slow_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    args = ["train", "faulty", "--experiments", str(slow_file), "--results", str(results), "--scale", "smoke",
+            "--no-mlflow", "--quiet"]
+    assert CliRunner().invoke(app, args).exit_code == 1
+    store = Store(results, "smoke")
+    folder = store.run_dir("faulty", "diverging", 0)
+    finished = store.manifest(folder)["finished"]
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 1 and "1 already done" in again.output and "1 failed" in again.output
+    assert "failed again" in again.output
+    assert store.manifest(folder)["status"] == "failed" and store.manifest(folder)["finished"] > finished
+    kept = CliRunner().invoke(app, [*args, "--skip-failed"])
+    assert kept.exit_code == 0 and "2 already done" in kept.output
+
+
 def test_two_concurrent_invocations_run_each_job_once(slow_file: Path, tmp_path: Path) -> None:
     results = tmp_path / "results"
     args = ("train", "table2", "--experiments", str(slow_file), "--results", str(results), "--quiet")
@@ -137,6 +214,98 @@ def test_evaluate_on_a_corrupt_run_folder_exits_2_and_changes_nothing(slow_file:
     (folder / "manifest.json").write_text("{ broken")
     result = CliRunner().invoke(app, ["evaluate", str(folder), "--results", str(store.root)])
     assert result.exit_code == 2 and "corrupt" in result.output
+
+
+def test_an_interrupted_mlflow_sync_is_repaired_by_the_next(slow_file: Path, tmp_path: Path, monkeypatch) -> None:
+    """Issue 23, defect 4: a stopped mirror left a run RUNNING with part of its metrics, forever."""
+    from mlflow.tracking import MlflowClient
+
+    results = tmp_path / "results"
+    store = Store(results, "smoke")
+    jobs = expand(load_experiments(slow_file), ["table3"], scale="smoke")
+    run_jobs(jobs, store)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    real_log_batch = MlflowClient.log_batch
+
+    def stopped_mid_run(self, run_id, metrics=(), *args, **kwargs):
+        if metrics:  # the first metrics batch lands half, then the sync dies
+            real_log_batch(self, run_id, metrics=metrics[:len(metrics) // 2])
+            raise ConnectionError("sync stopped mid-run")
+        return real_log_batch(self, run_id, metrics, *args, **kwargs)
+
+    monkeypatch.setattr(MlflowClient, "log_batch", stopped_mid_run)
+    with pytest.warns(UserWarning, match="MLflow mirror not updated"):
+        assert mirror_to_mlflow(store, uri) == 0
+    monkeypatch.setattr(MlflowClient, "log_batch", real_log_batch)
+    client = MlflowClient(tracking_uri=uri)
+
+    def active_runs():
+        return client.search_runs([e.experiment_id for e in client.search_experiments()])
+
+    broken = active_runs()
+    assert [run.info.status for run in broken] == ["RUNNING"]  # the defect as it was seen
+    expected = {}  # per stored run: how many td_loss points its metrics.parquet holds
+    for folder in store.run_folders():
+        metrics = pq.read_table(folder / "metrics.parquet").to_pandas()
+        expected[store.manifest(folder)["run_id"]] = int((metrics["key"] == "train/td_loss").sum())
+    assert len(client.get_metric_history(broken[0].info.run_id, "train/td_loss")) < expected[broken[0].data.tags["run_id"]]
+
+    result = CliRunner().invoke(app, ["sync", "--results", str(results), "--mlflow-uri", uri])
+    assert result.exit_code == 0 and "2 runs mirrored" in result.output, result.output
+    repaired = active_runs()
+    assert sorted(run.data.tags["run_id"] for run in repaired) == sorted(expected)  # one run per job
+    assert {run.info.status for run in repaired} == {"FINISHED"}
+    for run in repaired:
+        assert len(client.get_metric_history(run.info.run_id, "train/td_loss")) == expected[run.data.tags["run_id"]]
+    assert mirror_to_mlflow(store, uri) == 0  # level now
+
+    run_jobs(jobs[:1], store, force=True)  # a rerun of a job (same run id) replaces its mirror too
+    assert mirror_to_mlflow(store, uri) == 1
+    assert len(active_runs()) == 2
+
+
+COMMITTED_RUN = Path(__file__).resolve().parent.parent / "results/runs/experiment=table3/variant=implicit/seed=3"
+
+
+def test_evaluate_and_reach_on_a_copy_of_a_committed_run_keep_every_earlier_row(tmp_path: Path) -> None:
+    """Issue 23, defect 2: ``evaluate --weights best --episodes 3`` replaced the 20 committed episodes
+    behind a README figure, and every ``reach`` call added a row."""
+    if not (COMMITTED_RUN / "robustness.parquet").is_file():
+        pytest.skip(f"{COMMITTED_RUN} (the committed run of issue 23) is not in this checkout")
+    folder = tmp_path / "seed=3"
+    shutil.copytree(COMMITTED_RUN, folder)
+    before = {name: pq.read_table(folder / name).to_pandas() for name in ("robustness.parquet", "reach.parquet")}
+    runner = CliRunner()
+
+    def invoke(*args: str) -> None:
+        result = runner.invoke(app, [*args, str(folder), "--results", str(tmp_path / "results")])
+        assert result.exit_code == 0, result.output
+
+    def rows(name: str) -> pd.DataFrame:
+        return pq.read_table(folder / name).to_pandas()
+
+    def assert_earlier_rows_in_place(name: str) -> None:
+        now = rows(name)
+        old = before[name]
+        pd.testing.assert_frame_equal(now.iloc[:len(old)][list(old.columns)], old, check_dtype=False)
+
+    evaluation = ("evaluate", "--weights", "best", "--episodes", "3", "--max-steps", "30")
+    invoke(*evaluation)
+    assert len(rows("robustness.parquet")) == len(before["robustness.parquet"]) + 3
+    assert_earlier_rows_in_place("robustness.parquet")
+    invoke(*evaluation)  # the same evaluation again: stored already, nothing added
+    invoke("evaluate", "--weights", "best", "--episodes", "5", "--max-steps", "30")
+    invoke("evaluate", "--weights", "best", "--episodes", "3", "--max-steps", "40")
+    added = rows("robustness.parquet").iloc[len(before["robustness.parquet"]):]
+    assert added.groupby(["episodes", "max_steps"]).size().to_dict() == {(3, 30): 3, (3, 40): 3, (5, 30): 5}
+    assert set(added["code_version"]) == {CODE_VERSION}
+    assert_earlier_rows_in_place("robustness.parquet")
+
+    for _ in range(2):
+        invoke("criticality", "reach", "--weights", "best", "--samples", "32")
+    assert len(rows("reach.parquet")) == len(before["reach.parquet"]) + 1
+    assert_earlier_rows_in_place("reach.parquet")
+    assert rows("reach.parquet")["code_version"].iloc[-1] == CODE_VERSION
 
 
 def test_ray_backend_gives_the_same_metrics_as_the_local_pool(slow_file: Path, tmp_path: Path) -> None:
