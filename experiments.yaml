@@ -1,5 +1,5 @@
 # ncactl experiments: the thesis "Critically Pre-Trained Neural Cellular Automata as Robot
-# Controllers", METHOD.md section 7. Resolution: defaults <- experiment overrides <- variant
+# Controllers", docs/method.md section 7. Resolution: defaults <- experiment overrides <- variant
 # <- scale (its per_env block last). Every key is validated (ncactl/specs.py documents each).
 # "paper:" marks a value the thesis fixes; "ours:" a value we chose, with the reason.
 
@@ -7,7 +7,7 @@ defaults:
   seeds: 10                      # paper: ten seeds per experiment
   env: {id: CartPole-v1, max_steps: 2000}   # paper: validation up to 2000 steps
   nca:
-    height: 8                    # ours: feasibility.md: 8x8 beat 12x12 at equal N (inputs nearer outputs)
+    height: 8                    # ours: docs/feasibility.md: 8x8 beat 12x12 at equal N (inputs nearer outputs)
     width: 8
     channels: 12                 # ours: as the feasibility prototype (11 information + 1 output)
     perception: learned          # Variengien: learned 3x3 conv
@@ -16,7 +16,7 @@ defaults:
     pre_process_width: 16
     attention_reduction: 2
     fire_rate: 0.5               # Variengien / paper
-    steps: 24                    # ours: feasibility.md: N=24 learned best of 10/16/24 (~0.5 cells per step at rate 0.5)
+    steps: 24                    # ours: docs/feasibility.md: N=24 learned best of 10/16/24 (~0.5 cells per step at rate 0.5)
     bound: 5.0                   # Variengien: overflow beyond +-5
     bound_weight: 100.0          # Variengien: weight 100
     q_scale: 50.0                # ours: Q = 50 x last channel keeps Q (<= 100 at gamma 0.99) at <= 2 in the channel, inside the bound 5
@@ -34,20 +34,20 @@ defaults:
     env_steps: 2                 # paper and Variengien: K = 2
     early_memory: 1000           # paper: first 1000 transitions
     early_fraction: 0.25         # ours: share of each batch from the early memory
-    gamma: 0.99                  # ours (the thesis is silent): mlp control, 3 seeds, 3500 steps: curve mean 273 vs 228 at 0.95 (batch 32), 533 vs 273 with batch 128; at 0.95 Q saturates at 20 and the action gap is 2-3% of Q (learning-audit)
+    gamma: 0.99                  # ours (the thesis is silent): mlp control, 3 seeds, 3500 steps: curve mean 273 vs 228 at 0.95 (batch 32), 533 vs 273 with batch 128; at 0.95 Q saturates at 20 and the action gap is 2-3% of Q (docs/learning-audit.md)
     batch: 128                   # ours: mlp control, 3 seeds, gamma 0.99: curve mean 533 (batch 128) vs 273 (32) vs 423 (256); costs the NCA ~2.7x per step
     lattices: 2                  # ours: lattice configurations per transition (folded into the batch)
     eps_steps: 1500              # ours: linear 1 -> 0.05 over 1500 steps
     validate_every: 50
-    validate_episodes: 3         # ours: one episode jumps by +-100 (feasibility.md)
-    next_lattice: same           # METHOD.md eq. 8: s' is evaluated on the L_i that evaluated s
+    validate_episodes: 3         # ours: one episode jumps by +-100 (docs/feasibility.md)
+    next_lattice: same           # docs/method.md eq. 8: s' is evaluated on the L_i that evaluated s
   es:
     generations: 50              # paper: 50 generations (x3 on LunarLander)
-    mu: 20                       # ours: feasibility.md: mu 20 / sigma 0.2 moved, mu 10 / sigma 0.05 did not
+    mu: 20                       # ours: docs/feasibility.md: mu 20 / sigma 0.2 moved, mu 10 / sigma 0.05 did not
     sigma0: 0.2
     p0: 0.05                     # paper
     tensor_fraction: 0.1         # paper: 10% of the tensors
-    rule: lognormal              # METHOD.md: the paper's literal rule pushes p to 1 at once
+    rule: lognormal              # docs/method.md: the paper's literal rule pushes p to 1 at once
 
 variants:
   # architectures (Tables I-II); parameter counts are matched by widening the core
@@ -159,7 +159,7 @@ scales:
     es: {generations: 150}       #  average over 20 fresh episodes, 17 of 20 above 500); the paper's 3500 never passed 500
   tuned:                         # ours: full with the one paper-fixed value that caps the loop changed: Polyak tau 0.01
     ddqn: {tau: 0.01}            # instead of 0.1 (mlp control, 3 seeds, gamma 0.99, batch 128: curve mean 662 vs 533)
-  full-lattices4:                # full, with 4 lattice configurations per transition (readout noise, feasibility.md)
+  full-lattices4:                # full, with 4 lattice configurations per transition (readout noise, docs/feasibility.md)
     ddqn: {lattices: 4}
   smoke:                         # a first look in minutes: tiny budgets, 2 seeds
     seeds: 2

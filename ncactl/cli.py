@@ -1,4 +1,4 @@
-"""The ``ncactl`` command line: a thin Typer layer over plain functions (DESIGN.md, CLI contract).
+"""The ``ncactl`` command line: a thin Typer layer over plain functions (docs/design.md, CLI contract).
 
 Exit status: 0 success; 2 a usage or spec error (one message, no traceback); 1 a job failed
 (the others still ran and were stored; the summary lists the failures).
@@ -139,7 +139,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
              workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
              force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
              no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
-    """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
+    """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, docs/method.md section 3).
 
     Weights are cached by a content hash, so `ncactl train` reuses them. For a train experiment
     (e.g. lunarlander) only the cache is filled: its run folders are written by `ncactl train`.

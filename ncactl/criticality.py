@@ -1,4 +1,4 @@
-"""Dynamic correlation function, correlation length and a 2D Ising test bed (METHOD.md section 6).
+"""Dynamic correlation function, correlation length and a 2D Ising test bed (docs/method.md section 6).
 
 The estimator follows the thesis (eq. 3/4): for a record ``x[t, c, i, j]`` every site is centred
 in time, ``d = x - <x>_t``, and the dynamic correlation between two sites is
@@ -15,7 +15,7 @@ no temporal variance is masked, never divided by). ``xi`` comes from a weighted 
 squares fit of ``C(r) ~ A exp(-r / xi)`` in closed form, so ``1 / xi`` can serve as a loss.
 
 The Ising part (checkerboard Metropolis, J = 1, periodic) is the validation the method asks for:
-see ``reference/criticality.md`` for what a correct estimator must show. The exact critical
+see ``docs/criticality.md`` for what a correct estimator must show. The exact critical
 temperature is ``ISING_TC = 2.269``; the thesis's 2.18 is a property of its protocol.
 """
 
@@ -353,7 +353,7 @@ def inverse_correlation_length(
     on the points where ``C(r) > floor``, with weights ``C(r)^2`` (the inverse variance of
     ``log C`` by the delta method). Closed form, no iteration.
 
-    With ``detach_weights=True`` (default, criticality.md) the gradient holds the weights fixed
+    With ``detach_weights=True`` (default, docs/criticality.md) the gradient holds the weights fixed
     at their current values: it is the exact gradient of the fit with frozen weights, not of the
     returned value itself (which also moves through the weights); the two differ by a few per
     cent. ``detach_weights=False`` gives the exact gradient.
@@ -516,7 +516,7 @@ def ising_metropolis(
         record_sweeps: sweeps recorded (one frame each).
         generator: the only source of randomness.
         hot_start: True: random spins; False: all +1; None (default): cold below ``ISING_TC``,
-            hot above, per replica (criticality.md: the protocol that equilibrates fastest).
+            hot above, per replica (docs/criticality.md: the protocol that equilibrates fastest).
 
     Returns:
         float32 tensor [record_sweeps, replicas, L, L] of +-1 spins.
@@ -573,7 +573,7 @@ def ising_study(
         L: lattice side (even).
         temperatures: the temperatures to scan.
         replicas: independent chains per temperature.
-        equilibration_sweeps, record_sweeps: protocol (criticality.md: 1000 + 1000 at L = 16).
+        equilibration_sweeps, record_sweeps: protocol (docs/criticality.md: 1000 + 1000 at L = 16).
         seed: seeds the one ``torch.Generator`` of the run.
         hot_start: see ``ising_metropolis``.
         fit_min, fit_max, floor, normalisation: estimator options (defaults: the thesis's).

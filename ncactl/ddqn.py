@@ -1,4 +1,4 @@
-"""Double DQN control training of an NCA (METHOD.md section 4, the thesis's Appendix A).
+"""Double DQN control training of an NCA (docs/method.md section 4, the thesis's Appendix A).
 
 One loop, read top to bottom. Per optimisation step:
 
@@ -9,7 +9,7 @@ One loop, read top to bottom. Per optimisation step:
    configurations from the pool, all folded into one batch of B*N lattices, and regress
    ``Q_policy(s, a, L_i)`` on the target of eq. 8,
    ``r + (1 - done) * gamma * mean_i Q_target(s', argmax_a' Q_policy(s', a', L_i), L_i)``, with
-   the same configurations ``L_i`` that evaluated ``s`` (METHOD.md; option ``next_lattice:
+   the same configurations ``L_i`` that evaluated ``s`` (docs/method.md; option ``next_lattice:
    after`` starts s' from the lattice after processing s instead, the Bellman backup of a
    recurrent controller whose memory is the lattice).
    The loss is the MSE (or Huber, ``td_loss``) summed over the N lattices, plus the bound

@@ -1,9 +1,9 @@
 """Environments for control training: factory, environment pool, batched evaluation.
 
-Implements the environment side of METHOD.md section 4 (the DDQN environment pool: sample a
+Implements the environment side of docs/method.md section 4 (the DDQN environment pool: sample a
 stored start state, run K steps from it, put the reached state back, replace finished episodes by
 fresh resets) and section 5 (evaluate a whole ES population at once on vectorised environments,
-see also DESIGN.md "Performance design").
+see also docs/design.md "Performance design").
 
 - ``ENV_INFO`` / ``make_env``: the two supported gymnasium ids with their sizes, step caps,
   observation scales and success thresholds. CartPole-v1 is made with ``max_episode_steps=2000``
@@ -51,7 +51,7 @@ class EnvInfo:
     Attributes:
         obs_dim: observation size.
         n_actions: number of discrete actions.
-        max_steps: default episode cap (METHOD.md section 4: validation runs up to 2000 steps).
+        max_steps: default episode cap (docs/method.md section 4: validation runs up to 2000 steps).
         obs_scale: float32 [obs_dim], read-only. Divide an observation by it
             (``scale_observation``) so typical values lie roughly in [-1, 1].
         success_low: score counted as "training propensity" success (CartPole 150, Lunar 100).
@@ -173,7 +173,7 @@ def _time_limit(env: gym.Env) -> TimeLimit:
 
 
 # ---------------------------------------------------------------------------------------------
-# Environment pool (METHOD.md section 4)
+# Environment pool (docs/method.md section 4)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -287,7 +287,7 @@ class EnvPool:
 
 
 # ---------------------------------------------------------------------------------------------
-# Batched evaluation without autoreset (METHOD.md section 5, DESIGN.md performance)
+# Batched evaluation without autoreset (docs/method.md section 5, docs/design.md performance)
 # ---------------------------------------------------------------------------------------------
 
 

@@ -1,4 +1,4 @@
-"""Control training with the elitist (mu+lambda) evolution strategy (METHOD.md section 5).
+"""Control training with the elitist (mu+lambda) evolution strategy (docs/method.md section 5).
 
 The thesis's Appendices B-D. One generation, read top to bottom (:func:`evolve`):
 
@@ -17,7 +17,7 @@ per parameter tensor ``j``. Mutation picks ``round(tensor_fraction * n)`` tensor
 and, for each, updates its strategy parameters, then adds ``N(0, sigma_j)`` to the entries
 where ``U < p_j``. Two update rules (``ESSpec.rule``):
 
-- ``"lognormal"`` (default, METHOD.md): Schwefel's self-adaptation,
+- ``"lognormal"`` (default, docs/method.md): Schwefel's self-adaptation,
   ``sigma_j <- sigma_j * exp(tau' * N(0,1) + tau * N_j(0,1))`` with one shared draw per
   individual and one per tensor; ``p_j`` the same way (its own draws), clamped to [0, 1]. The
   learning rates are the standard values ``tau' = 1 / sqrt(2 n)``, ``tau = 1 / sqrt(2 sqrt(n))``

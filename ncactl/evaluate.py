@@ -1,6 +1,6 @@
 """Where the NCA meets the environment: batched episodes, robustness conditions, run metrics.
 
-Validation (METHOD.md section 4): greedy policy from a fresh reset, a fresh random lattice that
+Validation (docs/method.md section 4): greedy policy from a fresh reset, a fresh random lattice that
 persists through the episode, up to ``max_steps`` steps. Many episodes and many parameter sets
 (an ES population) run in one batched computation: lattices ``[E, P, C, H, W]`` against
 ``E * P`` batched environments.
@@ -146,7 +146,7 @@ def apply_condition(x: Tensor, condition: Condition, t: int, generator: RandomSo
 
 
 def curve_metrics(steps: np.ndarray, scores: np.ndarray, env_id: str) -> dict[str, float | bool]:
-    """Per-run metrics of a validation curve (METHOD.md section 7).
+    """Per-run metrics of a validation curve (docs/method.md section 7).
 
     Args:
         steps: [V] optimisation steps / generations of the validation points.

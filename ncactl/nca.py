@@ -1,6 +1,6 @@
 """The neural cellular automaton: shared core, old and new architectures, I/O cells, lattice pool.
 
-METHOD.md sections 1-2. A lattice of H x W cells with C float channels is updated residually and
+docs/method.md sections 1-2. A lattice of H x W cells with C float channels is updated residually and
 synchronously, ``x <- x + m * f(perceive(x))``, with a per-cell Bernoulli fire mask ``m`` and a
 zero-initialised last layer, so a fresh NCA is the identity. Channels 0..C-2 carry information;
 the last channel is the output channel, read at the output cells.
@@ -419,7 +419,7 @@ def random_lattices(n: int, spec: NCASpec, generator: torch.Generator) -> Tensor
 
 
 class LatticePool:
-    """A pool of lattices (METHOD.md section 2) that never takes back a NaN/Inf lattice.
+    """A pool of lattices (docs/method.md section 2) that never takes back a NaN/Inf lattice.
 
     ``sample`` draws a batch and swaps ``fresh`` of it for fresh random lattices; ``put_back``
     writes the evolved lattices back, replacing every non-finite one by a fresh lattice and

@@ -1,4 +1,4 @@
-"""Pre-training: standard, implicit-criticality and explicit-criticality (METHOD.md section 3).
+"""Pre-training: standard, implicit-criticality and explicit-criticality (docs/method.md section 3).
 
 All three share the lattice pool and the bound penalty and run N NCA steps per training step:
 
@@ -197,7 +197,7 @@ def succeeded(xi: float, spec: RunSpec) -> bool:
     """A pre-training succeeded when its final xi exceeds ``xi_success`` but stays within the lattice.
 
     An xi beyond the lattice size comes from a flat C(r): the lattice moves as a whole or holds a
-    frozen large-scale pattern (the ordered phase, trap 2 of reference/criticality.md), which
+    frozen large-scale pattern (the ordered phase, trap 2 of docs/criticality.md), which
     minimises ``1/xi`` without being critical. Such runs are stored as failed pre-trainings.
     """
     return spec.pretrain.xi_success < xi <= max(spec.nca.height, spec.nca.width)

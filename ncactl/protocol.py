@@ -1,4 +1,4 @@
-"""Experiments x variants x seeds -> jobs, and the executors that run them (DESIGN.md).
+"""Experiments x variants x seeds -> jobs, and the executors that run them (docs/design.md).
 
 A job is (experiment, variant, seed) with its fully resolved spec. ``run_job`` does one job end
 to end: pre-training (from the content-hashed cache when another job already computed it),

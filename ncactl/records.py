@@ -1,7 +1,7 @@
 """Metric names and the logging callback every training loop emits records through.
 
 Training code never writes files: it calls ``log(step, {name: value})`` and returns its
-result; the store decides where records go (DESIGN.md, data flow). Names are ``stage/name``
+result; the store decides where records go (docs/design.md, data flow). Names are ``stage/name``
 strings defined once, here.
 """
 

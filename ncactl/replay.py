@@ -1,4 +1,4 @@
-"""Replay memory with an early memory (METHOD.md section 4).
+"""Replay memory with an early memory (docs/method.md section 4).
 
 The first ``early_size`` transitions are kept for good in the early memory; later ones go to a
 ring-buffer main memory. Each batch draws ``round(early_fraction * batch)`` transitions from the
@@ -14,7 +14,7 @@ class ReplayMemory:
     """Transitions (obs, action, reward, next_obs, done) as preallocated numpy arrays.
 
     With ``lattice_shape`` (C, H, W) every transition also keeps the lattice that preceded its
-    observation (the persistent lattice regime, METHOD.md section 4), allocated up to the capacity
+    observation (the persistent lattice regime, docs/method.md section 4), allocated up to the capacity
     actually used.
     """
 

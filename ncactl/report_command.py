@@ -135,7 +135,7 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
                 break
     notes = (f"Rendered by `ncactl report` from {len(frame)} stored runs under `{store.runs}`, "
              f"against the seeds of scale `{scale}`. "
-             f"Our numbers beside the thesis's; thresholds and definitions as in METHOD.md section 7.")
+             f"Our numbers beside the thesis's; thresholds and definitions as in docs/method.md section 7.")
     findings = store.runs.parent / "FINDINGS.md"  # hand-written reading of this scale's tables, committed
     if findings.is_file():
         notes += "\n\n" + findings.read_text().strip()

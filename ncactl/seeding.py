@@ -1,7 +1,7 @@
 """One root seed per run, split into named, independent random streams.
 
 Every random draw in ncactl comes from a generator made here, never from a global RNG, so the
-same spec and seed give the same numbers (DESIGN.md, reliability contract). Streams are derived
+same spec and seed give the same numbers (docs/design.md, reliability contract). Streams are derived
 with ``numpy.random.SeedSequence`` from the root seed and a stable hash of the stream name, so
 adding a stream never changes the numbers of the others.
 

@@ -105,7 +105,7 @@ class NCASpec(Spec):
 
 class PretrainSpec(Spec):
     method: Literal["none", "standard", "implicit", "explicit"] = Field(
-        "implicit", description="METHOD.md section 3; none: no pre-training (a fresh network, e.g. the mlp control)")
+        "implicit", description="docs/method.md section 3; none: no pre-training (a fresh network, e.g. the mlp control)")
     steps: int = Field(1000, ge=0, description="pre-training optimisation steps")
     batch: int = Field(32, ge=1, description="lattices per step")
     pool_size: int = Field(256, ge=1, description="lattice pool size P")
@@ -118,7 +118,7 @@ class PretrainSpec(Spec):
     remove_spatial_mean: bool = Field(True, description="remove the per-frame spatial mean before C(r)")
     fit_max: float = Field(3.0, ge=1.0, description="largest r of the exponential fit (L/4..L/2 on small lattices)")
     explicit_fit: Literal["anchored", "free"] = Field(
-        "anchored", description="explicit loss: fit C(r) = exp(-r/xi) through C(0) = 1 (METHOD.md's form; default) "
+        "anchored", description="explicit loss: fit C(r) = exp(-r/xi) through C(0) = 1 (docs/method.md's form; default) "
                                 "or with a free amplitude (the reference estimator, which a rising C(r) games)")
     explicit_task_weight: float = Field(
         0.0, ge=0.0, json_schema_extra=ADDED,
@@ -151,11 +151,11 @@ class DDQNSpec(Spec):
     grad_norm: Literal["clip", "per_tensor"] = Field(
         "clip", description="clip: global norm clip at grad_clip; per_tensor: Variengien's g / (|g| + 1e-8) per tensor")
     next_lattice: Literal["same", "after"] = Field(
-        "same", description="lattices that evaluate s' in eq. 8: same (METHOD.md, the paper's listing: the L_i "
+        "same", description="lattices that evaluate s' in eq. 8: same (docs/method.md, the paper's listing: the L_i "
                             "that evaluated s) or after (the L_i after processing s: the recurrent Bellman backup)")
     lattice_regime: Literal["pool", "acting", "persistent"] = Field(
         "pool", json_schema_extra=ADDED,
-        description="which lattices act and learn (ours; METHOD.md section 4): pool = acting and learning lattices "
+        description="which lattices act and learn (ours; docs/method.md section 4): pool = acting and learning lattices "
                     "are drawn from and written back to the pool (CODE_VERSION 0.2.0); acting = only the acting "
                     "lattices are written back (the thesis's listing); persistent = each environment-pool slot "
                     "keeps one lattice through its episode, stored with every transition, and learning evaluates "

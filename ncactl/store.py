@@ -1,6 +1,6 @@
 """The result store: run folders, Parquet, manifests, locks, the pre-training cache, MLflow mirror.
 
-The only module that touches ``results/`` (DESIGN.md, result store). Layout::
+The only module that touches ``results/`` (docs/design.md, result store). Layout::
 
     <root>/runs/experiment=<e>/variant=<v>/seed=<k>/          scale "full" (the paper's counts)
         spec.json  manifest.json  metrics.parquet  evals.parquet  model.pt  [extra parquet]

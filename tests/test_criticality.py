@@ -1,4 +1,4 @@
-"""Tests for ncactl.criticality (METHOD.md section 6) and the Ising figures."""
+"""Tests for ncactl.criticality (docs/method.md section 6) and the Ising figures."""
 
 from __future__ import annotations
 
@@ -339,7 +339,7 @@ ISING_TEMPERATURES = [1.9, 2.0, 2.1, 2.2, 2.3, 2.4, 2.6, 3.0]
 
 
 def test_ising_xi_peaks_near_exact_tc():
-    # criticality.md: L = 16, 1000 + 1000 sweeps, median over 8 replicas peaks at 2.20-2.30;
+    # docs/criticality.md: L = 16, 1000 + 1000 sweeps, median over 8 replicas peaks at 2.20-2.30;
     # seeds 0-15 here all peaked at 2.2 or 2.3 with the ends >= 4.5x lower.
     rows = ising_scan(16, ISING_TEMPERATURES, replicas=8, equilibration_sweeps=1000,
                       record_sweeps=1000, seed=0)
@@ -351,7 +351,7 @@ def test_ising_xi_peaks_near_exact_tc():
     assert median[1.9] * 3 < median.max()
     assert median[3.0] * 3 < median.max()
     assert 2.15 < ISING_TC < 2.40
-    # Exponential fit over r <= L/4 at T = 3 gives ~1.45 (criticality.md), not the exact 2.137.
+    # Exponential fit over r <= L/4 at T = 3 gives ~1.45 (docs/criticality.md), not the exact 2.137.
     assert median[3.0] == pytest.approx(1.45, abs=0.1)
 
 

@@ -1,4 +1,4 @@
-"""Tests for ncactl.ddqn (METHOD.md section 4): the double-DQN target, stored transitions, loop."""
+"""Tests for ncactl.ddqn (docs/method.md section 4): the double-DQN target, stored transitions, loop."""
 
 from __future__ import annotations
 
@@ -241,7 +241,7 @@ def test_nan_in_the_initial_state_raises_training_diverged(make_spec, arch):
 
 @pytest.mark.parametrize("next_lattice", ["same", "after"])
 def test_next_state_is_evaluated_on_the_chosen_lattices(make_spec, monkeypatch, next_lattice):
-    """``same`` (METHOD.md): s' starts from the L_i that evaluated s; ``after``: from the lattices after s."""
+    """``same`` (docs/method.md): s' starts from the L_i that evaluated s; ``after``: from the lattices after s."""
     spec = make_spec({"ddqn": {"steps": 2, "next_lattice": next_lattice}})
     learn_calls, target_calls = [], []
     real_step, real_targets = ddqn.run_env_step, ddqn.td_targets

@@ -1,4 +1,4 @@
-"""The DDQN loop learns, and its lattice regimes store and write back what they say (METHOD.md section 4).
+"""The DDQN loop learns, and its lattice regimes store and write back what they say (docs/method.md section 4).
 
 Learning is checked on ``ContextualBandit-v0``, a one-step task (reward 1 for action
 ``obs_0 > 0``): Q* = r, so a loop that works must reach a greedy accuracy near 1 in a few hundred

@@ -1,4 +1,4 @@
-"""Tests for ncactl.nca (METHOD.md sections 1-2): core step, old/new architectures, I/O, pool."""
+"""Tests for ncactl.nca (docs/method.md sections 1-2): core step, old/new architectures, I/O, pool."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests for ncactl.pretrain (METHOD.md section 3), over the architecture x method family."""
+"""Tests for ncactl.pretrain (docs/method.md section 3), over the architecture x method family."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""REPORT.md with every table and figure under a short factual caption (METHOD.md section 7).
+"""REPORT.md with every table and figure under a short factual caption (docs/method.md section 7).
 
 Works on partial results: an experiment without runs gets a line saying so, missing and failed
 runs are listed. Same inputs give byte-identical tables and REPORT.md (no timestamps, fixed

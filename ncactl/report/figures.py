@@ -1,4 +1,4 @@
-"""The report's figures (METHOD.md section 7): validation curves, pre-training curves, lattices.
+"""The report's figures (docs/method.md section 7): validation curves, pre-training curves, lattices.
 
 Each function takes DataFrames from the store, writes one PNG and returns its path, or returns
 None (writing nothing) when it has no data. Figures are drawn on ``matplotlib.figure.Figure``

@@ -1,4 +1,4 @@
-"""Ising validation figures (the thesis's Figs. 1-2; METHOD.md sections 6-7).
+"""Ising validation figures (the thesis's Figs. 1-2; docs/method.md sections 6-7).
 
 Reads the rows of ``ncactl.criticality.ising_scan`` / ``ising_profiles`` as DataFrames; never
 imports torch.

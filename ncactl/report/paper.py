@@ -1,4 +1,4 @@
-"""The thesis's published numbers (Tables I-V) and score thresholds (METHOD.md section 7).
+"""The thesis's published numbers (Tables I-V) and score thresholds (docs/method.md section 7).
 
 Printed beside the reproduction's numbers in every table; never used to compute anything.
 """

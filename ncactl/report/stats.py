@@ -1,4 +1,4 @@
-"""Aggregate statistics over runs (METHOD.md section 7): IQM, bootstrap intervals, percentages.
+"""Aggregate statistics over runs (docs/method.md section 7): IQM, bootstrap intervals, percentages.
 
 The interquartile mean and the stratified bootstrap follow rliable (Agarwal et al. 2021,
 "Deep RL at the edge of the statistical precipice"). Everything is numpy only and every

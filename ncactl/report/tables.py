@@ -1,4 +1,4 @@
-"""One results table per experiment (METHOD.md section 7) and its Markdown, CSV and LaTeX files.
+"""One results table per experiment (docs/method.md section 7) and its Markdown, CSV and LaTeX files.
 
 Every metric is over the runs whose status is "done"; failed runs only count in ``runs``.
 The writers are small and dependency-free (no tabulate, no jinja2) so output is byte-stable.
