@@ -19,7 +19,8 @@ defaults:
     steps: 24                    # ours: docs/feasibility.md: N=24 learned best of 10/16/24 (~0.5 cells per step at rate 0.5)
     bound: 5.0                   # Variengien: overflow beyond +-5
     bound_weight: 100.0          # Variengien: weight 100
-    q_scale: 50.0                # ours: Q = 50 x last channel keeps Q (<= 100 at gamma 0.99) at <= 2 in the channel, inside the bound 5
+    q_scale: 1.0                 # ours: under ddqn.reward failure Q lies in [-1, 0], so the last channel holds Q itself, inside the bound 5
+                                 # (50 held the +1-per-step reward's Q <= 100 at gamma 0.99; LunarLander keeps 50, below)
   pretrain:
     steps: 3000                  # ours: implicit task loss 0.046 after 1000 steps, 0.002 after 3000 (measured, seed 0)
     batch: 32
@@ -40,6 +41,9 @@ defaults:
     eps_steps: 1500              # ours: linear 1 -> 0.05 over 1500 steps
     validate_every: 50
     validate_episodes: 3         # ours: one episode jumps by +-100 (docs/feasibility.md)
+    reward: failure              # ours (the thesis says only "Cart-Pole-v2"): -1 on failure, 0 otherwise; mlp control, seeds 0-9, gamma 0.99,
+                                 # batch 128, tau 0.1: curve mean 758 (every seed's max 2000) vs 345 with the environment's +1 per step, which
+                                 # makes Q climb to ~100 by bootstrapping with an action gap ~1% of it (docs/training-loop.md)
     next_lattice: same           # docs/method.md eq. 8: s' is evaluated on the L_i that evaluated s
   es:
     generations: 50              # paper: 50 generations (x3 on LunarLander)
@@ -74,6 +78,7 @@ variants:
 
   # the sensitivity experiment (ours): each variant changes one open setting of the loop from the defaults,
   # on the mlp control or on the new architecture after implicit pre-training
+  mlp-reward-env: {<<: *mlp, ddqn: {reward: env}}         # the environment's +1 per step (CODE_VERSION 0.2.0)
   mlp-gamma0.95: {<<: *mlp, ddqn: {gamma: 0.95}}
   mlp-gamma0.995: {<<: *mlp, ddqn: {gamma: 0.995}}
   mlp-batch32: {<<: *mlp, ddqn: {batch: 32}}
@@ -83,13 +88,15 @@ variants:
   mlp-eps750: {<<: *mlp, ddqn: {eps_steps: 750}}
   mlp-early-fraction0: {<<: *mlp, ddqn: {early_fraction: 0.0}}
   mlp-weight-decay0: {<<: *mlp, ddqn: {weight_decay: 0.0}}
-  implicit-gamma0.95: {<<: *implicit, ddqn: {gamma: 0.95}, nca: {q_scale: 10.0}}   # with its own q_scale (Q <= 20)
+  implicit-reward-env: {<<: *implicit, ddqn: {reward: env}, nca: {q_scale: 50.0}}   # with its own q_scale (Q <= 100)
+  implicit-gamma0.95: {<<: *implicit, ddqn: {gamma: 0.95}}
   implicit-batch32: {<<: *implicit, ddqn: {batch: 32}}
   implicit-tau0.01: {<<: *implicit, ddqn: {tau: 0.01}}
   implicit-acting: {<<: *implicit, ddqn: {lattice_regime: acting}}
   implicit-persistent: {<<: *implicit, ddqn: {lattice_regime: persistent, next_lattice: after}}
   implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
-  implicit-q-scale20: {<<: *implicit, nca: {q_scale: 20.0}}
+  implicit-q-scale5: {<<: *implicit, nca: {q_scale: 5.0}}
+  implicit-dueling: {<<: *implicit, nca: {q_readout: dueling}}   # value at q_scale, action gap at advantage_scale 5
 
 experiments:
   pretraining:
@@ -133,10 +140,10 @@ experiments:
   sensitivity:
     table: "ours"
     title: the loop's open settings one at a time around the defaults (DDQN, CartPole; mlp control and new + implicit)
-    variants: [mlp, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
+    variants: [mlp, mlp-reward-env, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
-               implicit, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-acting, implicit-persistent,
-               implicit-lattices1, implicit-q-scale20]
+               implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-acting, implicit-persistent,
+               implicit-lattices1, implicit-q-scale5, implicit-dueling]
     baselines: [mlp, implicit]
     overrides:
       seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol
@@ -148,8 +155,8 @@ experiments:
     overrides:
       env: {id: LunarLander-v3}
       pretrain: {method: explicit}
-      nca: {height: 10, width: 10}   # ours: 8 input cells + 4 output cells need a wider ring
-      ddqn: {steps: 10500}           # paper: 3x the CartPole budget
+      ddqn: {steps: 10500, reward: env}   # paper: 3x the CartPole budget; the environment's shaped reward
+      nca: {height: 10, width: 10, q_scale: 50.0}   # ours: 8 input cells + 4 output cells need a wider ring; Q of +-100s
       es: {generations: 150}         # paper: 3x
 
 scales:
@@ -157,8 +164,6 @@ scales:
   long:                          # ours: 3x the paper's DDQN steps and ES generations, the budget at which DDQN learned
     ddqn: {steps: 10500}         # (table3/implicit seed 0: > 500 at step 4600; its best weights held 1441 steps on
     es: {generations: 150}       #  average over 20 fresh episodes, 17 of 20 above 500); the paper's 3500 never passed 500
-  tuned:                         # ours: full with the one paper-fixed value that caps the loop changed: Polyak tau 0.01
-    ddqn: {tau: 0.01}            # instead of 0.1 (mlp control, 3 seeds, gamma 0.99, batch 128: curve mean 662 vs 533)
   full-lattices4:                # full, with 4 lattice configurations per transition (readout noise, docs/feasibility.md)
     ddqn: {lattices: 4}
   smoke:                         # a first look in minutes: tiny budgets, 2 seeds
