@@ -64,13 +64,17 @@ class StoreError(RuntimeError):
 
 
 @functools.cache
-def git_commit() -> str:
-    """The commit of the code that runs, with ``-dirty`` when the tree has local changes."""
-    here = Path(__file__).resolve().parent
+def git_commit(here: Path = Path(__file__).resolve().parent) -> str:
+    """The commit of the code that runs, with ``-dirty`` when the tree has local changes.
+
+    Changes to stored results and to Markdown pages do not make the code dirty: a protocol run
+    commits run folders into the same tree, and the next run's code is still the commit's.
+    """
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
                                 text=True, check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+                                ":(exclude,top)results", ":(exclude,glob,top)**/*.md"], cwd=here,
                                capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -376,3 +376,24 @@ def test_clean_partial_removes_leftover_temporaries_but_not_those_another_proces
     assert not any(folder.exists() for folder in leftovers)
     assert all(folder.exists() for folder in writing)
     assert store.clean_partial() == len(writing)  # their writer is gone: now they are leftovers
+
+
+def test_stored_results_and_markdown_do_not_make_the_code_dirty(tmp_path):
+    import subprocess
+
+    from ncactl.store import git_commit
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    for name in ("code.py", "README.md", "results/run.json"):
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        (tmp_path / name).write_text("0")
+    git("add", ".")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "0")
+    (tmp_path / "README.md").write_text("1")
+    (tmp_path / "results/run.json").write_text("1")
+    assert not git_commit.__wrapped__(tmp_path).endswith("-dirty")
+    (tmp_path / "code.py").write_text("1")
+    assert git_commit.__wrapped__(tmp_path).endswith("-dirty")
