@@ -15,6 +15,7 @@ All three share the lattice pool and the bound penalty and run N NCA steps per t
 
 Every method logs its loss per step and the correlation length xi of the current NCA every
 ``xi_every`` steps, measured by one fixed protocol (:func:`measure_xi`) so the methods compare.
+Whether a pre-training succeeded is judged on its weights afterwards (:mod:`ncactl.pretrain_success`).
 """
 
 from __future__ import annotations
@@ -48,7 +49,6 @@ class PretrainResult:
     state: dict[str, Tensor]
     final_xi: float
     final_loss: float  # mean task loss over the last 50 steps (NaN without steps)
-    succeeded: bool
     nonfinite_replaced: int
 
 
@@ -93,15 +93,28 @@ def driven_rollout(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, gene
     return x, stacked.reshape(t, b * c, h, w)
 
 
-def measure_xi(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices: int = 8) -> float:
-    """xi of the NCA's driven dynamics under one fixed protocol (same lattices, masks, inputs)."""
+@torch.no_grad()
+def xi_record(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices: int = 8) -> Tensor:
+    """The frames of the fixed xi protocol (same lattices, masks, inputs at every call for a seed).
+
+    Returns:
+        [T, lattices*(C-1), H, W] with T = corr_steps (``driven_rollout``'s frames).
+    """
     generator = torch_generator(seed, "xi")
     fire = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
-    with torch.no_grad():
-        x = random_lattices(lattices, nca.spec, generator).unsqueeze(1)
-        _, frames = driven_rollout(params, nca, x, spec, generator, fire)
-        return float(criticality.correlation_length(frames, remove_spatial_mean=spec.remove_spatial_mean,
-                                                    fit_max=spec.fit_max, floor=spec.xi_floor))
+    x = random_lattices(lattices, nca.spec, generator).unsqueeze(1)
+    return driven_rollout(params, nca, x, spec, generator, fire)[1]
+
+
+def xi_of(frames: Tensor, spec: PretrainSpec) -> float:
+    """xi of recorded frames by the reference estimator (free amplitude, the spec's window)."""
+    return float(criticality.correlation_length(frames, remove_spatial_mean=spec.remove_spatial_mean,
+                                                fit_max=spec.fit_max, floor=spec.xi_floor))
+
+
+def measure_xi(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices: int = 8) -> float:
+    """xi of the NCA's driven dynamics under one fixed protocol (:func:`xi_record`)."""
+    return xi_of(xi_record(params, nca, spec, seed, lattices), spec)
 
 
 def explicit_loss(frames: Tensor, spec: PretrainSpec) -> Tensor:
@@ -190,14 +203,5 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
         progress(step, p.steps)
     final_loss = sum(task_losses[-50:]) / len(task_losses[-50:]) if task_losses else float("nan")
     state = {name: param.detach().clone() for name, param in nca.params.items()}
-    return PretrainResult(state, xi, final_loss, succeeded(xi, spec), pool.nonfinite_replaced)
+    return PretrainResult(state, xi, final_loss, pool.nonfinite_replaced)
 
-
-def succeeded(xi: float, spec: RunSpec) -> bool:
-    """A pre-training succeeded when its final xi exceeds ``xi_success`` but stays within the lattice.
-
-    An xi beyond the lattice size comes from a flat C(r): the lattice moves as a whole or holds a
-    frozen large-scale pattern (the ordered phase, trap 2 of docs/criticality.md), which
-    minimises ``1/xi`` without being critical. Such runs are stored as failed pre-trainings.
-    """
-    return spec.pretrain.xi_success < xi <= max(spec.nca.height, spec.nca.width)

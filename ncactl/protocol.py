@@ -30,6 +30,7 @@ import torch
 
 from ncactl import interrupts, records
 from ncactl.machine import machine_info
+from ncactl.seeding import attempt_seed
 from ncactl.specs import Experiments, RunSpec
 from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
@@ -93,37 +94,95 @@ def _tensor_bytes(payload: dict) -> bytes:
     return buffer.getvalue()
 
 
-def ensure_pretrained(job: Job, store: Store, progress: records.Progress) -> Path:
-    """The cache folder of the job's pre-trained weights, computed once per content hash."""
-    from ncactl.pretrain import pretrain
+class PretrainingFailed(RuntimeError):
+    """No attempt of a success-gated pre-training passed; ``info`` is the last attempt's."""
 
-    key = pretrain_key(job.spec, job.seed)
+    def __init__(self, message: str, info: dict):
+        super().__init__(message)
+        self.info = info
+
+
+def ensure_pretrained(job: Job, store: Store, progress: records.Progress, attempt: int = 0) -> Path:
+    """The cache folder of pre-training ``attempt`` of the job (sub-seed ``attempt_seed``), computed
+    once per content hash. Its info holds the success measures (:mod:`ncactl.pretrain_success`)."""
+    from ncactl.pretrain import pretrain
+    from ncactl.pretrain_success import measure_state
+
+    seed = attempt_seed(job.seed, attempt)
+    key = pretrain_key(job.spec, seed)
     with store.pretrain_lock(key):
         cached = store.cached_pretrain(key)
         if cached is None:
             inner = RunRecorder()
-            result = pretrain(job.spec, job.seed, inner.logger("pretrain"), progress)
-            info = {"final_xi": result.final_xi, "final_loss": result.final_loss, "succeeded": result.succeeded,
+            result = pretrain(job.spec, seed, inner.logger("pretrain"), progress)
+            info = {"final_xi": result.final_xi, "final_loss": result.final_loss,
+                    "measures": measure_state(job.spec, seed, result.state), "seed": seed,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,
                     "method": job.spec.pretrain.method, "machine": machine_info()}
             cached = store.commit_pretrain(key, _tensor_bytes(result.state), inner.metrics_frame(), info)
     return cached
 
 
-def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
-                     progress: records.Progress) -> tuple[dict, dict]:
-    """The job's pre-trained weights from the cache (``ensure_pretrained``); its metrics go to ``recorder``.
+def attempt_info(job: Job, cached: Path, attempt: int) -> dict:
+    """A cached attempt's info, judged by the job's success test (``succeeded``, ``criteria``).
+
+    Entries cached before the success test existed lack its measures: they are measured here
+    from the stored weights (deterministic, the weights untouched) and not written back.
+    """
+    from ncactl.pretrain_success import judge, measure_state
+
+    info = json.loads((cached / "info.json").read_text())
+    if "measures" not in info:
+        state = torch.load(cached / "weights.pt", weights_only=True)
+        info["measures"] = measure_state(job.spec, attempt_seed(job.seed, attempt), state)
+    test = judge(info["measures"], job.spec)
+    info.update(succeeded=test.succeeded, criteria=test.passed, failures=test.failures(), attempt=attempt)
+    return info
+
+
+def gate(job: Job, store: Store, progress: records.Progress, *, computed: bool = True) -> tuple[Path, dict] | None:
+    """The pre-training a job starts from, success-gated (docs/method.md section 3).
+
+    A gated method (``pretrain.gated``) tries attempts 0..M-1 (M = ``pretrain.attempts``) and
+    takes the first that passes; another method takes attempt 0 whether it passed or not. Every
+    attempt is cached. ``computed=False``: compute nothing, None when an attempt it needs is not cached.
 
     Returns:
-        (state dict of the NCA parameters, info with final_xi / succeeded / cache key). Method
-        ``none``: the fresh network of the run's ``init`` stream and an empty info; nothing cached.
+        (cache folder, info with ``attempt`` and ``attempts`` = how many were tried).
+    Raises:
+        PretrainingFailed: a gated control training (stage ``train``) with no passing attempt. A
+            gated pre-training experiment (stage ``pretrain``) returns its last attempt instead: the
+            failure is its measurement.
+    """
+    p = job.spec.pretrain
+    count = p.attempts if p.gated else 1
+    for attempt in range(count):
+        cached = (ensure_pretrained(job, store, progress, attempt) if computed
+                  else store.cached_pretrain(pretrain_key(job.spec, attempt_seed(job.seed, attempt))))
+        if cached is None:
+            return None
+        info = {**attempt_info(job, cached, attempt), "attempts": attempt + 1}
+        if info["succeeded"] or not p.gated:
+            return cached, info
+    if job.spec.stage == "train":
+        raise PretrainingFailed(f"no pre-training attempt of {count} passed the success test "
+                                f"(attempt {count - 1}: {info['failures']})", info)
+    return cached, info
+
+
+def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
+                     progress: records.Progress) -> tuple[dict, dict]:
+    """The job's pre-trained weights from the cache (:func:`gate`); its metrics go to ``recorder``.
+
+    Returns:
+        (state dict of the NCA parameters, info with final_xi / succeeded / attempts / cache key).
+        Method ``none``: the fresh network of the run's ``init`` stream and an empty info; nothing cached.
     """
     if job.spec.pretrain.method == "none":
         from ncactl.pretrain import build_nca
 
         return {k: v.detach().clone() for k, v in build_nca(job.spec, job.seed).params.items()}, {}
-    cached = ensure_pretrained(job, store, progress)
-    info = json.loads((cached / "info.json").read_text())
+    cached, info = gate(job, store, progress)
     metrics = pq.read_table(cached / "metrics.parquet").to_pandas()
     recorder.metrics.extend(metrics.itertuples(index=False, name=None))
     state = torch.load(cached / "weights.pt", weights_only=True)
@@ -139,7 +198,12 @@ def run_summary(spec: RunSpec, curve_steps: list[int], curve_scores: list[float]
     summary.update(env=spec.env.id, arch=spec.arch, pretrain=spec.pretrain.method,
                    control=spec.control if spec.stage == "train" else "none",
                    pretrain_xi=pretrain_info.get("final_xi"), pretrain_loss=pretrain_info.get("final_loss"),
-                   pretrain_succeeded=pretrain_info.get("succeeded"))
+                   pretrain_succeeded=pretrain_info.get("succeeded"),
+                   pretrain_attempts=pretrain_info.get("attempts"), pretrain_attempt=pretrain_info.get("attempt"))
+    for name, value in pretrain_info.get("measures", {}).items():  # the success test (pretrain_success)
+        if name != "xi":  # xi is final_xi: the same protocol on the same weights
+            summary[f"pretrain_{name}"] = value
+        summary[f"pretrain_{name}_ok"] = pretrain_info["criteria"][name]
     return summary
 
 
@@ -194,8 +258,9 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         _raise_if_interrupted(error)
         reason = f"{type(error).__name__}: {error}"
         detail = traceback.format_exc(limit=3)
+        info = error.info if isinstance(error, PretrainingFailed) else {}
         store.commit_run(spec, job.seed, recorder, status="failed", reason=reason, started=started,
-                         summary={"traceback": detail, **run_summary(spec, [], [], {})}, machine=machine_info())
+                         summary={"traceback": detail, **run_summary(spec, [], [], info)}, machine=machine_info())
         return Outcome(job.name, "failed", reason, time.time() - started)
 
 
@@ -204,15 +269,27 @@ def cache_pretraining(job: Job, store: Store, progress: records.Progress = recor
 
     The cache is content-hashed and deterministic, so ``--force`` does not recompute it.
     """
-    if job.spec.pretrain.method == "none" or store.cached_pretrain(pretrain_key(job.spec, job.seed)) is not None:
+    if _pretraining_cached(job, store):
         return Outcome(job.name, "skipped")
     started = time.time()
     try:
-        ensure_pretrained(job, store, progress)
+        gate(job, store, progress)
+    except PretrainingFailed as error:  # every attempt is cached: the failure is the run's, not the cache's
+        return Outcome(job.name, "done", f"{error}", time.time() - started)
     except Exception as error:  # like ``execute``: a failure is reported, the other jobs go on
         _raise_if_interrupted(error)
         return Outcome(job.name, "failed", f"{type(error).__name__}: {error}", time.time() - started)
     return Outcome(job.name, "done", wall_s=time.time() - started)
+
+
+def _pretraining_cached(job: Job, store: Store) -> bool:
+    """Whether every attempt the job's gate needs is cached (always, for method ``none``)."""
+    if job.spec.pretrain.method == "none":
+        return True
+    try:
+        return gate(job, store, records.no_progress, computed=False) is not None
+    except PretrainingFailed:
+        return True
 
 
 def _raise_if_interrupted(error: Exception) -> None:
@@ -311,7 +388,7 @@ def run_jobs(jobs: list[Job], store: Store, *, workers: int = 1, backend: str = 
 def _stored(job: Job, store: Store, skip_failed: bool) -> bool:
     """Whether a rerun would skip this job: its result (run folder, or cache entry) is stored."""
     if job.cache_only:
-        return job.spec.pretrain.method == "none" or store.cached_pretrain(pretrain_key(job.spec, job.seed)) is not None
+        return _pretraining_cached(job, store)
     return Store(store.root, job.scale).is_done(job.spec, job.seed, count_failed=skip_failed)
 
 

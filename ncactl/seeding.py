@@ -55,6 +55,22 @@ def torch_generator(seed: int, name: str) -> torch.Generator:
     return generator
 
 
+ATTEMPT_SEED_BASE = 2**40
+"""Sub-seeds of pre-training attempts 1, 2, ... lie in [2**40, 2**62), far from any run seed."""
+
+
+def attempt_seed(seed: int, attempt: int) -> int:
+    """The seed of pre-training attempt ``attempt`` of run seed ``seed`` (docs/method.md section 3).
+
+    Attempt 0 is the run seed itself, so a single attempt is the pre-training an ungated run has;
+    attempt k > 0 is derived from (seed, k) alone, so the same seed tries the same attempts.
+    """
+    if attempt == 0:
+        return int(seed)
+    state = np.random.SeedSequence([int(seed), zlib.crc32(b"attempt"), int(attempt)]).generate_state(2, dtype=np.uint32)
+    return ATTEMPT_SEED_BASE + (int(state[0]) << 32 | int(state[1])) % (2**62 - ATTEMPT_SEED_BASE)
+
+
 def episode_seeds(rng: np.random.Generator, n: int, *, evaluation: bool) -> np.ndarray:
     """Draw ``n`` environment reset seeds; evaluation seeds never collide with training ones.
 

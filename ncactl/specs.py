@@ -126,7 +126,33 @@ class PretrainSpec(Spec):
                     "> 0 also trains the post-process: maximising xi alone shuts the inputs out (reach R^2 0.019)")
     xi_floor: float = Field(0.01, gt=0.0, lt=1.0, description="C(r) below this is noise and left out of the fit")
     xi_every: int = Field(25, ge=1, description="log xi every this many steps (xi needs its own rollout)")
-    xi_success: float = Field(1.5, gt=0.0, description="a pre-training succeeds when its final xi exceeds this (and stays within the lattice size)")
+    xi_success: float = Field(1.5, gt=0.0, description="success test: the final xi must exceed this (the xi floor)")
+    xi_max_fraction: float = Field(
+        0.5, gt=0.0, json_schema_extra=ADDED,
+        description="success test: the final xi must be at most this x min(H, W) (about L/2: a larger xi is a flat C(r))")
+    success_min_decay: float = Field(
+        0.1, json_schema_extra=ADDED,
+        description="success test: C(1) - C(min(H, W) // 2) must reach this (a flat, zero or rising C(r) fails)")
+    success_min_variance: float = Field(
+        1e-4, ge=0.0, json_schema_extra=ADDED,
+        description="success test: the median over sites of the temporal variance of the driven information "
+                    "channels must exceed this (a dead or frozen lattice fails)")
+    success_min_reach: float = Field(
+        0.5, le=1.0, json_schema_extra=ADDED,
+        description="success test: the input reach R^2 (median over output features, ncactl.reach) must exceed "
+                    "this (outputs blind to the observation fail)")
+    gate_methods: tuple[Literal["standard", "implicit", "explicit"], ...] = Field(
+        ("explicit",), json_schema_extra=ADDED,
+        description="methods whose runs are success-gated: up to `attempts` pre-trainings, control training "
+                    "from the first that passes, failed run when none does; other methods run one attempt, ungated")
+    attempts: int = Field(
+        3, ge=1, json_schema_extra=ADDED,
+        description="success gating: pre-training attempts M per seed of a gated method (sub-seeds from the run seed)")
+
+    @property
+    def gated(self) -> bool:
+        """Whether runs of this pre-training are success-gated (``method`` in ``gate_methods``)."""
+        return self.method in self.gate_methods
 
     @model_validator(mode="after")
     def _fresh_fits(self) -> "PretrainSpec":
@@ -137,6 +163,12 @@ class PretrainSpec(Spec):
         if self.explicit_task_weight > 0 and self.method != "explicit":
             raise ValueError("explicit_task_weight applies to method explicit only")
         return self
+
+
+GATE_FIELDS = ("xi_max_fraction", "success_min_decay", "success_min_variance", "success_min_reach",
+               "gate_methods", "attempts")
+"""PretrainSpec fields of the success test and the gating: they never change pre-trained weights,
+so the pre-training cache key leaves them out (``xi_success`` predates them and stays in it)."""
 
 
 class DDQNSpec(Spec):

@@ -39,7 +39,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ncactl.specs import RunSpec, flatten, spec_hash
+from ncactl.specs import GATE_FIELDS, RunSpec, flatten, spec_hash
 
 CODE_VERSION = "0.3.0"
 """Bumped whenever a change alters results; part of every run id (not the git commit, so
@@ -89,9 +89,21 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+GATE_VERSION = "1"
+"""Part of the run id and training key of success-gated runs only (``spec.pretrain.gated``): a gated
+run differs from the ungated one its spec described before gating existed (it may start from another
+attempt, or fail), so it gets a new id; ungated runs keep theirs."""
+
+
+def _with_gate(payload: dict, spec: RunSpec) -> dict:
+    if spec.pretrain.gated:
+        payload["gate"] = GATE_VERSION
+    return payload
+
+
 def run_id(spec: RunSpec, seed: int) -> str:
-    """Content hash of the resolved spec, the seed and the code version."""
-    return spec_hash({"spec": spec.hash_payload(), "seed": seed, "code": CODE_VERSION})
+    """Content hash of the resolved spec, the seed and the code version (and the gate, when gated)."""
+    return spec_hash(_with_gate({"spec": spec.hash_payload(), "seed": seed, "code": CODE_VERSION}, spec))
 
 
 def training_key(spec: RunSpec, seed: int) -> str:
@@ -99,7 +111,7 @@ def training_key(spec: RunSpec, seed: int) -> str:
     names and protocol seed count, the seed and the code version. Table I "new", Table II "new"
     and Table III "standard" are one training (the seed streams never see the names)."""
     payload = spec.hash_payload(exclude={"experiment", "variant", "seeds"})
-    return spec_hash({"spec": payload, "seed": seed, "code": CODE_VERSION})
+    return spec_hash(_with_gate({"spec": payload, "seed": seed, "code": CODE_VERSION}, spec))
 
 
 # how Q is read from the output cells: control training uses them, pre-training never does
@@ -107,9 +119,10 @@ READOUT_FIELDS = ("q_scale", "q_readout", "advantage_scale")
 
 
 def pretrain_key(spec: RunSpec, seed: int) -> str:
-    """Content hash of everything that determines pre-trained weights (not the Q readout)."""
+    """Content hash of everything that determines pre-trained weights (not the Q readout, nor the
+    success test and gating). ``seed``: the run seed, or an attempt's sub-seed (``attempt_seed``)."""
     return spec_hash({"env": spec.env.id, "nca": spec.nca.hash_payload(exclude=set(READOUT_FIELDS)),
-                      "pretrain": spec.pretrain.hash_payload(), "seed": seed,
+                      "pretrain": spec.pretrain.hash_payload(exclude=set(GATE_FIELDS)), "seed": seed,
                       "code": PRETRAIN_CODE_VERSION})
 
 

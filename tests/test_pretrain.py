@@ -34,7 +34,6 @@ def test_every_method_runs_and_logs_loss_and_xi(make_spec, arch, method):
             assert value == value and abs(value) < float("inf")
     last_xi = [v[records.PRETRAIN_XI] for _, v in calls if records.PRETRAIN_XI in v][-1]
     assert result.final_xi == last_xi >= 0.0
-    assert result.succeeded == (result.final_xi > p.xi_success)
     assert result.nonfinite_replaced == 0
     nca = build_nca(spec, 0)
     assert set(result.state) == set(nca.params)
@@ -170,13 +169,3 @@ def test_diverging_pretraining_raises(make_spec, method):
     spec = make_spec({"pretrain": {"method": method, "lr": 1e30, "steps": 4}})
     with pytest.raises(records.TrainingDiverged):
         pretrain(spec, 0)
-
-
-def test_success_needs_a_finite_xi_within_the_lattice(tiny_spec) -> None:
-    from ncactl.pretrain import succeeded
-
-    threshold, size = tiny_spec.pretrain.xi_success, max(tiny_spec.nca.height, tiny_spec.nca.width)
-    assert succeeded(threshold + 0.5, tiny_spec)
-    assert not succeeded(threshold * 0.9, tiny_spec)  # short-ranged
-    assert not succeeded(1000.0, tiny_spec)  # flat C(r): ordered, not critical
-    assert succeeded(float(size), tiny_spec) and not succeeded(size + 0.1, tiny_spec)

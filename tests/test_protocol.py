@@ -23,7 +23,8 @@ from ncactl.store import Store, mirror_to_mlflow, read_run, runs_dataset
 from tests.conftest import TINY
 
 TINY_FILE = {
-    "defaults": deep_merge(TINY, {"seeds": 2, "env": {"max_steps": 40}, "pretrain": {"steps": 4},
+    # ungated: the tiny explicit pre-training fails the success test (tests/test_gating.py gates)
+    "defaults": deep_merge(TINY, {"seeds": 2, "env": {"max_steps": 40}, "pretrain": {"steps": 4, "gate_methods": []},
                                   "es": {"generations": 2, "mu": 4, "episodes": 1}}),
     "variants": {"standard": {"pretrain": {"method": "standard"}},
                  "implicit": {"pretrain": {"method": "implicit"}},

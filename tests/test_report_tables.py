@@ -297,13 +297,18 @@ def test_pretrain_table_on_a_hand_built_store() -> None:
         "seed": [0, 1, 0, 1, 2], "status": ["done"] * 4 + ["failed"], "control": ["none"] * 5,
         "pretrain_loss": [0.1, 0.3, 0.5, 0.7, 9.0], "pretrain_xi": [1.0, 3.0, 2.0, 4.0, 99.0],
         "pretrain_succeeded": [False, True, True, True, False],
+        "pretrain_reach_ok": [False, True, True, True, False], "pretrain_attempts": [None, None, 1, 3, 3],
     })
     table = pretrain_table(frame, "pre", ["implicit", "explicit"]).set_index("variant")
     assert table.loc["implicit", "runs"] == 2 and table.loc["explicit", "runs"] == 2  # failed run left out
     assert table.loc["implicit", "final loss"] == pytest.approx(0.2)
     assert table.loc["explicit", "final xi"] == pytest.approx(3.0)
     assert table.loc["explicit", "xi std"] == pytest.approx(2 ** 0.5)
-    assert table.loc["implicit", "xi success %"] == 50.0 and table.loc["explicit", "xi success %"] == 100.0
+    assert table.loc["implicit", "pretrain success %"] == 50.0 and table.loc["explicit", "pretrain success %"] == 100.0
+    assert table.loc["implicit", "reach ok %"] == 50.0
+    assert table.loc["explicit", "attempts"] == 2.0  # seeds 0 and 1: 1 and 3 attempts, both passed at last
+    assert table.loc["explicit", "attempt failure %"] == pytest.approx(50.0)  # 2 of 4 attempts failed
+    assert pd.isna(table.loc["implicit", "attempts"])  # ungated
 
 
 def test_job_hours_count_a_copied_run_only_where_it_ran(tmp_path):

@@ -188,8 +188,10 @@ def _experiment_section(
         slug = _slug(name)
         caption = (f"{title}. Final pre-training task loss (mean of the last 50 steps; 1/xi for explicit), "
                    "final correlation length xi (fixed measurement protocol; 0: no correlation above the fit's floor, "
-                   "1000: the fit's cap, a flat C(r)), and the share of runs whose final xi lies above the "
-                   "spec's threshold and within the lattice size (a successful pre-training).")
+                   "1000: the fit's cap, a flat C(r)), the share of runs whose pre-training passed the success test "
+                   "(xi in (xi_success, L/2], C(r) not flat, the lattice alive, the outputs seeing the "
+                   "observation; docs/method.md section 3) and of each criterion, and where gated the mean "
+                   "attempts per run and the share of attempts that failed.")
         write_table(table, tables_dir, f"table_{slug}", caption=caption)
         return lines + [f"**{label}.** {caption}", "", to_markdown(table),
                         f"Files: [md](tables/table_{slug}.md), [csv](tables/table_{slug}.csv), "

@@ -49,7 +49,13 @@ _FORMATS = {
     "final loss": "{:.4f}",
     "final xi": "{:.2f}",
     "xi std": "{:.2f}",
-    "xi success %": "{:.0f}",
+    "pretrain success %": "{:.0f}",
+    "xi ok %": "{:.0f}",
+    "decay ok %": "{:.0f}",
+    "variance ok %": "{:.0f}",
+    "reach ok %": "{:.0f}",
+    "attempts": "{:.2f}",
+    "attempt failure %": "{:.0f}",
     "propensity %": "{:.0f}",
     "success %": "{:.0f}",
     "average": "{:.1f}",
@@ -247,10 +253,17 @@ def write_table(
     return paths
 
 
+PRETRAIN_CRITERIA = ("xi", "decay", "variance", "reach")
+"""The success test's criteria (ncactl/pretrain_success.py); summary flags ``pretrain_<name>_ok``."""
+
+
 def pretrain_table(summaries: pd.DataFrame, experiment: str, variants: Sequence[str] | None = None) -> pd.DataFrame:
     """One row per pre-training method: runs, final task loss and xi (mean, std), success %.
 
-    Success is the spec's criterion (final xi above ``xi_success``), meaningful for explicit runs.
+    "pretrain success %": the share of runs whose pre-training passed the whole success test
+    (docs/method.md section 3); "<criterion> ok %": the share passing each criterion, where the
+    summaries hold it; "attempts": mean attempts per run and "attempt failure %" the share of all
+    attempts that failed, where the runs were success-gated (``pretrain_attempts``).
     """
     runs = summaries[(summaries["experiment"] == experiment) & (summaries["status"] == "done")]
     rows = []
@@ -259,9 +272,19 @@ def pretrain_table(summaries: pd.DataFrame, experiment: str, variants: Sequence[
         loss = pd.to_numeric(group.get("pretrain_loss", pd.Series(dtype=float)), errors="coerce")
         xi = pd.to_numeric(group.get("pretrain_xi", pd.Series(dtype=float)), errors="coerce")
         flags = group.get("pretrain_succeeded", pd.Series(dtype=bool)).astype(bool)
-        rows.append({"variant": variant, "runs": len(group),
-                     "final loss": loss.mean() if len(loss) else np.nan,
-                     "final xi": xi.mean() if len(xi) else np.nan,
-                     "xi std": xi.std(ddof=1) if len(xi) > 1 else np.nan,
-                     "xi success %": 100.0 * flags.mean() if len(flags) else np.nan})
+        row = {"variant": variant, "runs": len(group),
+               "final loss": loss.mean() if len(loss) else np.nan,
+               "final xi": xi.mean() if len(xi) else np.nan,
+               "xi std": xi.std(ddof=1) if len(xi) > 1 else np.nan,
+               "pretrain success %": 100.0 * flags.mean() if len(flags) else np.nan}
+        for name in PRETRAIN_CRITERIA:
+            if f"pretrain_{name}_ok" in runs:
+                ok = group[f"pretrain_{name}_ok"].dropna().astype(bool)
+                row[f"{name} ok %"] = 100.0 * ok.mean() if len(ok) else np.nan
+        if "pretrain_attempts" in runs:
+            tries = pd.to_numeric(group["pretrain_attempts"], errors="coerce").dropna()
+            passed = group.loc[tries.index, "pretrain_succeeded"].astype(bool).sum()
+            row["attempts"] = tries.mean() if len(tries) else np.nan
+            row["attempt failure %"] = 100.0 * (1 - passed / tries.sum()) if tries.sum() else np.nan
+        rows.append(row)
     return pd.DataFrame(rows)
