@@ -74,7 +74,7 @@ def test_a_frozen_lattice_fails(make_spec) -> None:
 
 def test_an_nca_whose_update_is_zero_is_dead_and_blind(tiny_spec) -> None:
     nca = build_nca(tiny_spec, 0)  # a fresh NCA: update_w = 0, only the clamped input cells move
-    assert float(nca.params["update_w"].abs().max()) == 0.0
+    assert float(nca.params["update_w"].detach().abs().max()) == 0.0
     test = judge(measure(nca.stacked(), nca, tiny_spec.pretrain, 0), tiny_spec)
     assert not test.passed["variance"] and not test.passed["reach"] and not test.succeeded, test.values
 
@@ -166,7 +166,7 @@ def test_a_failed_gate_stores_a_failed_run_with_its_reason_and_exits_1(tmp_path:
     proc = run_ncactl("train", "gated", "--experiments", str(spec_file), "--results", str(results),
                       "--no-mlflow", "--quiet")
     assert proc.returncode == 1, proc.stderr
-    assert "no pre-training attempt of 2 passed" in proc.stderr
+    assert "no pre-training attempt of 2 passed" in " ".join(proc.stderr.split())  # Rich wraps lines
     store = Store(results)
     [folder] = store.run_folders()
     manifest = store.manifest(folder)
