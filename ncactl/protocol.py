@@ -1,8 +1,9 @@
 """Experiments x variants x seeds -> jobs, and the executors that run them (docs/design.md).
 
 A job is (experiment, variant, seed) with its fully resolved spec. ``run_job`` does one job end
-to end: pre-training (from the content-hashed cache when another job already computed it),
-control training, per-run metrics, and an atomic commit of the run folder. Jobs run in this
+to end: pre-training (from the content-hashed cache when another job already computed it;
+success-gated attempts for the methods the spec gates, :func:`gate`), control training, per-run
+metrics, and an atomic commit of the run folder. Jobs run in this
 process, in a local process pool (one torch thread per worker), or as Ray tasks; the result of a
 job depends only on its spec and seed, never on the executor.
 
