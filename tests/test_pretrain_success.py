@@ -177,3 +177,15 @@ def test_a_failed_gate_stores_a_failed_run_with_its_reason_and_exits_1(tmp_path:
     assert summary["pretrain_reach_ok"] is False and summary["pretrain_attempt"] == 1
     assert len(list(store.cache.iterdir())) == 2
 
+
+
+def test_a_gated_pretraining_experiment_stores_its_failure_as_a_done_measurement(make_spec, tmp_path) -> None:
+    from ncactl.protocol import execute
+
+    spec = make_spec({"stage": "pretrain", "pretrain": {"method": "explicit", "attempts": 2, "success_min_reach": 1.0}})
+    store = Store(tmp_path)
+    assert execute(Job(spec, seed=0), store).status == "done"
+    [folder] = store.run_folders()
+    summary = store.manifest(folder)["summary"]
+    assert (summary["pretrain_attempts"], summary["pretrain_attempt"], summary["pretrain_succeeded"]) == (2, 1, False)
+    assert set(summary) >= {"pretrain_decay", "pretrain_variance", "pretrain_reach", "pretrain_xi_ok"}
