@@ -61,6 +61,23 @@ NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow 
 SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
 
 
+def mirror(store: Store, uri: str | None, quiet: bool = False) -> int:
+    """Bring the MLflow mirror level with a progress bar; print its warning, if any; return the
+    number of runs written."""
+    from ncactl.store import mirror_to_mlflow
+
+    with Progress(TextColumn("MLflow mirror"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, disable=quiet or not console.is_terminal, transient=True) as bar:
+        task = bar.add_task("mirror", total=None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            written = mirror_to_mlflow(store, uri, progress=lambda done, total: bar.update(task, completed=done, total=total))
+    for warning in caught:
+        if "MLflow mirror" in str(warning.message):
+            console.print(f"[yellow]warning:[/] {warning.message}", soft_wrap=True, highlight=False)
+    return written
+
+
 def fail(message: str, code: int = 2) -> None:
     console.print(f"[bold red]error:[/] {message}", soft_wrap=True, highlight=False)
     raise typer.Exit(code)
@@ -73,7 +90,6 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
     """Expand, run and summarise jobs; exit 1 when any failed, 130 when a signal stopped them."""
     from ncactl import protocol
     from ncactl.interrupts import EXIT_STATUS, Interrupted
-    from ncactl.store import mirror_to_mlflow
 
     if seeds is not None and seed is not None:
         fail("give --seeds or --seed, not both")
@@ -118,12 +134,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
                           soft_wrap=True, highlight=False)
             raise typer.Exit(EXIT_STATUS) from None
     if not no_mlflow:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            mirror_to_mlflow(store, mlflow_uri)
-        for warning in caught:
-            if "MLflow mirror" in str(warning.message):
-                console.print(f"[yellow]warning:[/] {warning.message}")
+        mirror(store, mlflow_uri, quiet)
     console.print(f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
                   f"{summary.count('busy')} held by another process, {summary.count('failed')} failed")
     for outcome in summary.failed:
@@ -246,9 +257,7 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
     for problem in problems:
         console.print(f"[yellow]skipped unreadable file:[/] {problem}")
     if sync_mlflow:
-        from ncactl.store import mirror_to_mlflow
-
-        mirror_to_mlflow(Store(results), mlflow_uri)
+        mirror(Store(results), mlflow_uri)
     console.print(f"report written: {path}")
 
 
@@ -259,7 +268,7 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
     Runs missing from MLflow are added; a run that a stopped sync left partial (or that mirrors an
     earlier rerun of its job) is deleted and written again.
     """
-    from ncactl.store import ensure_writable_folder, mirror_to_mlflow
+    from ncactl.store import ensure_writable_folder
 
     if not results.is_dir():
         fail(f"no results directory {results}")
@@ -268,8 +277,10 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
             ensure_writable_folder(results, f"results directory {results} is not writable (the MLflow mirror lives there)")
         except StoreError as error:
             fail(str(error))
-    added = mirror_to_mlflow(Store(results), mlflow_uri)
-    console.print(f"{added} runs mirrored to MLflow")
+    added = mirror(Store(results), mlflow_uri)
+    console.print(f"{added} runs mirrored to MLflow (artifacts and MLflow's log beside its database; "
+                  f"`mlflow ui --backend-store-uri {mlflow_uri or f'sqlite:///{results}/mlflow.db'}`)",
+                  soft_wrap=True, highlight=False)
 
 
 @criticality_app.command("reach")

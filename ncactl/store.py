@@ -7,7 +7,9 @@ The only module that touches ``results/`` (docs/design.md, result store). Layout
     <root>/scales/<scale>/runs/experiment=<e>/...             any other named scale
     <root>/cache/pretrain/<hash>/   weights.pt  metrics.parquet  info.json
     <root>/locks/                   one lock file per job (filelock)
-    <root>/mlflow.db                the MLflow mirror (rebuilt from the Parquet store)
+    <root>/mlflow.db                the MLflow mirror (rebuilt from the Parquet store, ncactl.mirror)
+    <root>/mlartifacts/             its artifacts (copies of the run folders' files)
+    <root>/mlflow.log               MLflow's own log lines
 
 A run folder is written under a dot-prefixed temporary name (ignored by pyarrow.dataset) and
 renamed when complete, so a folder that exists is whole.
@@ -39,7 +41,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ncactl.specs import RunSpec, flatten, spec_hash
+from ncactl.specs import RunSpec, spec_hash
 
 CODE_VERSION = "0.3.0"
 """Bumped whenever a change alters results; part of every run id (not the git commit, so
@@ -518,79 +520,23 @@ def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
 
 # ---------------------------------------------------------------------- MLflow mirror
 
-def mirror_to_mlflow(store: Store, uri: str | None = None) -> int:
-    """Bring the MLflow mirror level with the Parquet store; return the number of runs written
-    (added, or repaired: see ``_mirror``).
+def mirror_to_mlflow(store: Store, uri: str | None = None, progress=None) -> int:
+    """Bring the MLflow mirror level with the Parquet store (``ncactl.mirror``); return the number
+    of runs written (added, or repaired). ``progress(done, total)`` is called per run folder.
 
     One process does this (never the workers): SQLite stores race under concurrent migration.
     When the tracking store is unavailable or locked, warn and return; a later call catches up.
+    MLflow's own log lines go to ``<results>/mlflow.log``.
     """
-    uri = uri or f"sqlite:///{(store.root / 'mlflow.db').resolve()}"
+    from ncactl import mirror
+
+    uri = mirror.tracking_uri(store, uri)
     try:
         store.locks.mkdir(parents=True, exist_ok=True)
+        mirror.quiet_third_party(store.root / "mlflow.log")
         with filelock.FileLock(store.locks / "mlflow.lock", timeout=600):
-            return _mirror(store, uri)
+            return mirror.mirror(store, uri, progress)
     except Exception as error:  # the mirror must never cost a stored run
         warnings.warn(f"MLflow mirror not updated ({type(error).__name__}: {error}); "
                       f"the Parquet store is complete, rerun `ncactl sync` later", stacklevel=2)
         return 0
-
-
-MIRRORED_TAG = "ncactl.mirrored"
-"""Set last on a complete MLflow run, to the ``finished`` time of the stored run it mirrors: a run
-without it (a sync stopped mid-run) or with another time (the job was rerun) is rewritten."""
-
-
-def _mirror(store: Store, uri: str) -> int:
-    """Add every stored run that the MLflow store lacks, or holds only partly or stale; return how
-    many were written (one process at a time: see the lock).
-
-    Per run the mirror is a transaction: a run counts as mirrored only once its last write (the
-    :data:`MIRRORED_TAG`) landed; any other MLflow run with its run id (left RUNNING by a stopped
-    sync, mirroring an earlier rerun of the job, or a duplicate) is deleted and the run written
-    again from Parquet.
-    """
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(tracking_uri=uri)
-    written = 0
-    folders = [(scaled, folder) for scaled in store.scales() for folder in scaled.run_folders()]
-    for scaled, folder in folders:
-        manifest = scaled.manifest(folder)
-        if not manifest:
-            continue
-        name = f"ncactl/{manifest['experiment']}{scale_suffix(scaled.scale)}"
-        experiment = client.get_experiment_by_name(name)
-        experiment_id = experiment.experiment_id if experiment else client.create_experiment(name)
-        version = repr(manifest.get("finished"))
-        existing = client.search_runs([experiment_id], f"tags.run_id = '{manifest['run_id']}'")
-        complete = [run for run in existing if run.data.tags.get(MIRRORED_TAG) == version]
-        for run in existing:
-            if not complete or run.info.run_id != complete[0].info.run_id:
-                client.delete_run(run.info.run_id)  # partial, stale or a duplicate: never left beside the real one
-        if not complete:
-            _write_mlflow_run(client, experiment_id, folder, manifest, version)
-            written += 1
-    return written
-
-
-def _write_mlflow_run(client, experiment_id: str, folder: Path, manifest: dict, version: str) -> None:
-    """One MLflow run from one run folder: tags, params, metrics, status, and the completion tag last."""
-    from mlflow.entities import Metric, Param, RunTag
-
-    data = read_run(folder)
-    run = client.create_run(experiment_id, run_name=f"{manifest['variant']}/seed={manifest['seed']}")
-    tags = [RunTag(k, str(manifest[k])) for k in ("experiment", "variant", "seed", "status", "run_id")]
-    params = [Param(k, str(v)[:6000]) for k, v in flatten(data["spec"]).items()]
-    metrics = [Metric(f"{row.key}", float(row.value), 0, int(row.step))
-               for row in data["metrics"].itertuples() if pd.notna(row.value)]
-    for key, value in (manifest.get("summary") or {}).items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and pd.notna(value):
-            metrics.append(Metric(f"summary/{key}", float(value), 0, 0))
-    client.log_batch(run.info.run_id, tags=tags)
-    for start in range(0, len(params), 100):
-        client.log_batch(run.info.run_id, params=params[start:start + 100])
-    for start in range(0, len(metrics), 1000):
-        client.log_batch(run.info.run_id, metrics=metrics[start:start + 1000])
-    client.set_terminated(run.info.run_id, "FINISHED" if manifest["status"] == "done" else "FAILED")
-    client.set_tag(run.info.run_id, MIRRORED_TAG, version)

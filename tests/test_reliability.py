@@ -21,6 +21,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from ncactl import mirror
 from ncactl.cli import app
 from ncactl.protocol import expand, run_jobs
 from ncactl.specs import deep_merge, load_experiments
@@ -225,18 +226,16 @@ def test_an_interrupted_mlflow_sync_is_repaired_by_the_next(slow_file: Path, tmp
     jobs = expand(load_experiments(slow_file), ["table3"], scale="smoke")
     run_jobs(jobs, store)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    real_log_batch = MlflowClient.log_batch
+    real_insert = mirror.insert_metrics
 
-    def stopped_mid_run(self, run_id, metrics=(), *args, **kwargs):
-        if metrics:  # the first metrics batch lands half, then the sync dies
-            real_log_batch(self, run_id, metrics=metrics[:len(metrics) // 2])
-            raise ConnectionError("sync stopped mid-run")
-        return real_log_batch(self, run_id, metrics, *args, **kwargs)
+    def stopped_mid_run(client, run_id, metrics):
+        real_insert(client, run_id, metrics[:len(metrics) // 2])  # the metrics land half, then the sync dies
+        raise ConnectionError("sync stopped mid-run")
 
-    monkeypatch.setattr(MlflowClient, "log_batch", stopped_mid_run)
+    monkeypatch.setattr(mirror, "insert_metrics", stopped_mid_run)
     with pytest.warns(UserWarning, match="MLflow mirror not updated"):
         assert mirror_to_mlflow(store, uri) == 0
-    monkeypatch.setattr(MlflowClient, "log_batch", real_log_batch)
+    monkeypatch.setattr(mirror, "insert_metrics", real_insert)
     client = MlflowClient(tracking_uri=uri)
 
     def active_runs():
