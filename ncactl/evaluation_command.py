@@ -33,7 +33,7 @@ from ncactl.store import (
 
 EVALUATION_KEYS = ["condition", "weights", "eval_seed", "episodes", "max_steps", "code_version"]
 """What defines an evaluation in ``robustness.parquet`` (the episode seeds follow from seed and count)."""
-REACH_KEYS = ["weights", "samples", "seed", "code_version"]
+REACH_KEYS = ["weights", "samples", "eval_seed", "code_version"]
 """What defines a row of ``reach.parquet``."""
 WEIGHTS = ("final", "best")
 
@@ -111,7 +111,7 @@ def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: in
     """Input reach (:func:`ncactl.reach.input_reach`) of a stored run; appended to ``reach.parquet``.
 
     Returns:
-        (one row: weights, samples, seed, code_version and the reach measures; True when it was
+        (one row: weights, samples, eval_seed, code_version and the reach measures; True when it was
         computed and added now, False when the same row was stored already).
     """
     from ncactl.reach import input_reach
@@ -123,6 +123,6 @@ def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: in
     if stored is not None:
         return stored.tail(1), False
     measures = input_reach(nca.stacked(), nca, torch_generator(seed, "reach"), samples=samples)
-    row = pd.DataFrame([{"weights": weights, "samples": samples, "seed": seed, "code_version": CODE_VERSION, **measures}])
+    row = pd.DataFrame([{"weights": weights, "samples": samples, "eval_seed": seed, "code_version": CODE_VERSION, **measures}])
     stored, added = append_rows(path, row, REACH_KEYS)
     return stored.tail(1), added

@@ -115,10 +115,30 @@ def pretrain_key(spec: RunSpec, seed: int) -> str:
                       "code": PRETRAIN_CODE_VERSION})
 
 
+PARTITION_KEYS = ("experiment", "variant", "seed")
+"""The Hive partitions of a run tree: no table in a run folder has a column of these names."""
+
+RENAMED_COLUMNS = {"seed": "eval_seed"}
+"""Columns of stored run-folder tables from before a name clashed with a partition (reach.parquet's
+sampling seed): renamed whenever the file is read through the store or extended."""
+
+
+def store_schema(table: pa.Table) -> pa.Table:
+    """``table`` as the store writes it: text as ``string`` (pandas 3 makes ``large_string``; mixed,
+    the two types break a dataset over several files), no column named like a partition."""
+    fields = []
+    for field_ in table.schema:
+        name = RENAMED_COLUMNS.get(field_.name, field_.name)
+        kind = pa.string() if pa.types.is_large_string(field_.type) else field_.type
+        fields.append(pa.field(name, kind, field_.nullable))
+    return table.rename_columns([f.name for f in fields]).cast(pa.schema(fields)).replace_schema_metadata(None)
+
+
 def write_parquet(frame: pd.DataFrame | pa.Table, path: Path, schema: pa.Schema | None = None) -> None:
     """Write a frame (or an Arrow table) to ``path`` through a temporary file and a rename (never
-    half-written)."""
+    half-written), in the store's schema (:func:`store_schema`)."""
     table = frame if isinstance(frame, pa.Table) else pa.Table.from_pandas(frame, schema=schema, preserve_index=False)
+    table = store_schema(table)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     pq.write_table(table, tmp)
     os.replace(tmp, path)
@@ -150,7 +170,7 @@ def find_rows(path: Path, key: dict[str, Any]) -> pd.DataFrame | None:
     if not path.is_file():
         return None
     try:
-        stored = pq.read_table(path).to_pandas()
+        stored = store_schema(pq.read_table(path)).to_pandas()
     except (OSError, pa.ArrowException) as error:
         raise StoreError(f"{path} is unreadable: {error}") from None
     same = _matching(stored, key)
@@ -174,10 +194,10 @@ def append_rows(path: Path, rows: pd.DataFrame, keys: list[str]) -> tuple[pd.Dat
         stored = find_rows(path, key)
         if stored is not None:
             return stored, False
-        table = pa.Table.from_pandas(rows, preserve_index=False)
+        table = store_schema(pa.Table.from_pandas(rows, preserve_index=False))
         if path.is_file():
-            table = pa.concat_tables([pq.read_table(path), table], promote_options="permissive")
-        write_parquet(table.replace_schema_metadata(None), path)
+            table = pa.concat_tables([store_schema(pq.read_table(path)), table], promote_options="permissive")
+        write_parquet(table, path)
     return rows, True
 
 
@@ -490,7 +510,7 @@ def collect(store: Store, name: str) -> tuple[pd.DataFrame, list[str]]:
         if not path.is_file():
             continue
         try:
-            frame = pq.read_table(path).to_pandas()
+            frame = store_schema(pq.read_table(path)).to_pandas()
         except (OSError, pa.ArrowException) as error:
             problems.append(f"{path}: {error}")
             continue
