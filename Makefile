@@ -7,8 +7,8 @@ SCALE  ?= full
 # a smoke run writes results-smoke/ so it never replaces full-scale run folders
 RESULTS ?= $(if $(filter smoke,$(SCALE)),results-smoke,results)
 WORKERS ?= 2
-# full and smoke: <results>/report; any other scale: its own folder beside its run tree
-REPORT_OUT := $(if $(filter full smoke,$(SCALE)),$(RESULTS)/report,$(RESULTS)/scales/$(SCALE)/report)
+# the report goes where `ncactl report` puts it: <results>/report at scale full,
+# <results>/scales/<scale>/report at any other (ncactl/report_command.py, report_folder)
 STAMP  := $(VENV)/.installed
 # PORTABLE=1: MKL and oneDNN run their AVX2 code paths (ncactl/machine.py PORTABLE_KERNELS), which
 # gave the same bytes with ATen's AVX2 and AVX-512 kernels: reproducible on any x86-64 CPU with
@@ -42,15 +42,19 @@ lint: $(STAMP)
 
 # Every experiment and ablation at SCALE, the Ising figure, then the report. Resumable: finished
 # jobs are skipped, so rerunning after an interruption loses only the jobs in flight.
+# A finished Ising scan (<results>/ising/scan.parquet) is kept; `make ising` reruns it.
 reproduce: $(STAMP)
-	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))
+	test -f $(RESULTS)/ising/scan.parquet || $(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))
 	for e in pretraining table1 table2 table3 table4 table5 es-start sensitivity lunarlander; do \
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(REPORT_OUT); exit $${status:-0}
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE); exit $${status:-0}
+
+ising: $(STAMP)
+	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))
 
 report: $(STAMP)
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) --out $(REPORT_OUT)
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run

@@ -22,13 +22,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table  # noqa: E402
 
 from ncactl.specs import SpecError, load_experiments  # noqa: E402
-from ncactl.store import Store, StoreError  # noqa: E402
+from ncactl.store import FULL_SCALE, Store, StoreError  # noqa: E402
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+HELP = {"help_option_names": ["-h", "--help"]}
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, context_settings=HELP,
                   help="Train neural cellular automata as robot controllers and reproduce the thesis "
                        "'Critically Pre-Trained NCA as Robot Controllers'. Specs live in experiments.yaml; "
                        "results in results/ (Parquet is the source of truth, MLflow a mirror).")
-criticality_app = typer.Typer(no_args_is_help=True, help="Criticality tools: the Ising validation (Figs. 1-2) and the input reach of a trained NCA.")
+criticality_app = typer.Typer(no_args_is_help=True, context_settings=HELP, help="Criticality tools: the Ising validation (Figs. 1-2) and the input reach of a trained NCA.")
 app.add_typer(criticality_app, name="criticality")
 console = Console(stderr=True)
 
@@ -76,6 +77,31 @@ def mirror(store: Store, uri: str | None, quiet: bool = False) -> int:
         if "MLflow mirror" in str(warning.message):
             console.print(f"[yellow]warning:[/] {warning.message}", soft_wrap=True, highlight=False)
     return written
+
+
+def version_text() -> str:
+    """``ncactl <package version> (code version <CODE_VERSION>, commit <git commit>)``."""
+    from importlib import metadata
+
+    from ncactl.store import CODE_VERSION, git_commit
+
+    try:
+        package = metadata.version("ncactl")
+    except metadata.PackageNotFoundError:
+        package = "unknown"
+    return f"ncactl {package} (code version {CODE_VERSION}, commit {git_commit()[:12]})"
+
+
+@app.callback(invoke_without_command=True)
+def root(ctx: typer.Context,
+         version: Annotated[bool, typer.Option("--version", is_eager=True, help="print the version and exit")] = False) -> None:
+    """Train neural cellular automata as robot controllers and reproduce the thesis."""
+    if version:
+        print(version_text())
+        raise typer.Exit()
+    if ctx.invoked_subcommand is None:
+        print(ctx.get_help())
+        raise typer.Exit()
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -238,20 +264,36 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
 
 
 @app.command()
-def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default <results>/report)")] = None,
-           scale: Annotated[str, typer.Option("--scale", help="the scale whose seeds count as expected")] = "full",
+def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default: <results>/report at scale full, <results>/scales/<scale>/report at any other)")] = None,
+           scale: Annotated[str | None, typer.Option("--scale", help="the scale to report, whose seeds count as expected (default: full, or the one scale that has runs)")] = None,
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
+           allow_empty: Annotated[bool, typer.Option("--allow-empty", help="render a report with no runs instead of exiting 2")] = False,
            sync_mlflow: Annotated[bool, typer.Option("--sync-mlflow/--no-sync-mlflow", help="bring the MLflow mirror level")] = True,
            mlflow_uri: MlflowOpt = None) -> None:
-    """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store."""
-    from ncactl.report_command import build_report
+    """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store.
+
+    Without --scale: scale full, or the only scale that has runs; when several others have runs,
+    or none has, it exits 2 and names the scales that have runs. Examples: `ncactl report`,
+    `ncactl report --results results-smoke --scale smoke --no-sync-mlflow`.
+    """
+    from ncactl.report_command import build_report, pick_scale, report_folder
     from ncactl.store import ensure_writable_folder
 
-    store = Store(results, scale)
     try:
-        out = out or store.runs.parent / "report"  # <results>/report at scale full
+        specs = load_experiments(experiments)
+        if scale is not None and scale not in specs.scale_names:
+            raise SpecError(f"unknown scale {scale!r}; known: {', '.join(specs.scale_names)}")
+        if not results.is_dir():
+            raise StoreError(f"no results directory {results}")
+        if out is None:  # the report goes into the results directory: it must be writable
+            ensure_writable_folder(results, f"results directory {results} is not writable")
+        chosen = pick_scale(results, scale, allow_empty=allow_empty)
+        if scale is None and chosen != FULL_SCALE:
+            console.print(f"no runs at scale {FULL_SCALE}: reporting scale {chosen}", highlight=False)
+        store = Store(results, chosen)
+        out = out or report_folder(store)
         ensure_writable_folder(out, f"report folder {out} is not writable")
-        path, problems = build_report(store, load_experiments(experiments), out, scale)
+        path, problems = build_report(store, specs, out, chosen)
     except (SpecError, StoreError) as error:
         fail(str(error))
     for problem in problems:

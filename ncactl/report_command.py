@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 
 from ncactl.report import write_report
 from ncactl.specs import Experiments, SpecError, spec_differences
-from ncactl.store import FULL_SCALE, Store, collect, run_id, summaries
+from ncactl.store import FULL_SCALE, Store, StoreError, collect, run_id, summaries
 
 
 def _experiment_table(experiments: Experiments, scale: str) -> dict[str, dict]:
@@ -101,13 +101,49 @@ def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tup
     return pd.Series(current, index=frame.index, dtype=bool), lines
 
 
+def scales_with_runs(root: Path) -> dict[str, int]:
+    """Scale -> number of stored run folders, for every scale of ``root`` that holds runs."""
+    counts = {scaled.scale: len(scaled.run_folders()) for scaled in Store(root).scales()}
+    return {scale: count for scale, count in counts.items() if count}
+
+
+def pick_scale(root: Path, scale: str | None, *, allow_empty: bool = False) -> str:
+    """The scale to report: ``scale``, or (None) full when it has runs, else the one scale that has.
+
+    Raises:
+        StoreError: the results directory is missing; it holds no runs (at ``scale``) and
+            ``allow_empty`` is off; or, without ``scale``, several other scales have runs.
+    """
+    if not Path(root).is_dir():
+        raise StoreError(f"no results directory {root}")
+    have = scales_with_runs(root)
+    listed = ", ".join(f"{name} ({count} runs)" for name, count in have.items()) or "none"
+    if scale is None:
+        if FULL_SCALE in have or (not have and allow_empty):
+            return FULL_SCALE
+        if len(have) == 1:
+            return next(iter(have))
+        hint = "; ask for one with --scale <scale>" if have else "; train first, or pass --allow-empty"
+        raise StoreError(f"no runs at scale {FULL_SCALE} under {root}; scales with runs: {listed}{hint}")
+    if scale not in have and not allow_empty:
+        raise StoreError(f"no runs at scale {scale} under {root}; scales with runs: {listed} "
+                         f"(--allow-empty renders an empty report)")
+    return scale
+
+
+def report_folder(store: Store) -> Path:
+    """Where a scale's report goes: ``<results>/report`` at scale full,
+    ``<results>/scales/<scale>/report`` at any other (the Makefile follows the same rule)."""
+    return store.runs.parent / "report"
+
+
 def build_report(store: Store, experiments: Experiments, out: Path | None = None,
                  scale: str = "full") -> tuple[Path, list[str]]:
     """Write the report; return (REPORT.md path, unreadable files skipped).
 
     ``scale`` says how many seeds every experiment expects (missing runs are listed).
     """
-    out = out or store.runs.parent / "report"  # <root>/report at scale full
+    out = out or report_folder(store)
     frame, problems = summaries(store)
     evals, bad_evals = collect(store, "evals")
     metrics, bad_metrics = collect(store, "metrics")

@@ -1,0 +1,70 @@
+"""`ncactl report` picks its scale or says which scales have runs; `--version`, `-h` (issue 24)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from ncactl.cli import app
+from ncactl.protocol import expand, run_jobs
+from ncactl.specs import load_experiments
+from ncactl.store import CODE_VERSION, Store
+from tests.test_protocol import TINY_FILE
+
+
+@pytest.fixture
+def tiny_file(tmp_path: Path) -> Path:
+    path = tmp_path / "experiments.yaml"
+    path.write_text(yaml.safe_dump(TINY_FILE))
+    return path
+
+
+def report(tiny_file: Path, results: Path, *args: str):
+    return CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
+                                    "--no-sync-mlflow", *args])
+
+
+def test_a_store_with_only_smoke_runs_is_reported_at_smoke_without_asking(tiny_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), Store(results, "smoke"))
+    result = report(tiny_file, results)
+    assert result.exit_code == 0, result.output
+    assert "reporting scale smoke" in result.output
+    text = (results / "scales" / "smoke" / "report" / "REPORT.md").read_text()
+    assert "from 2 stored runs" in text
+    assert not (results / "report").exists()  # one rule: a scale's report sits beside its run tree
+
+
+def test_several_other_scales_with_runs_exit_2_naming_them(tiny_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), Store(results, "smoke"))
+    shutil.copytree(results / "scales" / "smoke", results / "scales" / "long")
+    result = report(tiny_file, results)
+    assert result.exit_code == 2, result.output
+    assert "smoke (2 runs)" in result.output and "long (2 runs)" in result.output and "--scale" in result.output
+    asked = report(tiny_file, results, "--scale", "full")
+    assert asked.exit_code == 2 and "no runs at scale full" in asked.output, asked.output
+
+
+@pytest.mark.parametrize("make", [lambda p: p.mkdir(), lambda p: None], ids=["empty", "missing"])
+def test_an_empty_or_missing_results_directory_exits_2_unless_allowed(tiny_file: Path, tmp_path: Path, make) -> None:
+    results = tmp_path / "results"
+    make(results)
+    result = report(tiny_file, results)
+    assert result.exit_code == 2, result.output
+    assert "no runs" in result.output or "no results directory" in result.output, result.output
+    if results.is_dir():
+        allowed = report(tiny_file, results, "--allow-empty")
+        assert allowed.exit_code == 0 and (results / "report" / "REPORT.md").is_file(), allowed.output
+
+
+def test_version_and_short_help() -> None:
+    version = CliRunner().invoke(app, ["--version"])
+    assert version.exit_code == 0 and CODE_VERSION in version.output and version.output.startswith("ncactl ")
+    for args in (["-h"], ["report", "-h"], ["criticality", "-h"]):
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0 and "Usage" in result.output, args
