@@ -45,6 +45,12 @@ class Weights(StrEnum):
     best = "best"
 
 
+class EvalWeights(StrEnum):
+    final = "final"
+    best = "best"
+    both = "both"
+
+
 ExperimentsOpt = Annotated[Path, typer.Option("--experiments", help="experiment spec file")]
 ResultsOpt = Annotated[Path, typer.Option("--results", help="results directory (the store)")]
 ScaleOpt = Annotated[str, typer.Option("--scale", help="named scale from experiments.yaml: smoke | full | long | full-lattices4")]
@@ -58,6 +64,8 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
 MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
 VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
 WeightsOpt = Annotated[Weights, typer.Option("--weights", help="final (end of training) or best (best validation point)")]
+EvalSeedOpt = Annotated[int, typer.Option("--eval-seed", "--seed", min=0,
+                                          help="evaluation seed: draws the episodes, never a run seed (--seed: an old name for it)")]
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
 SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
 
@@ -235,31 +243,44 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
              episodes: Annotated[int, typer.Option("--episodes", min=1, help="episodes")] = 10,
              max_steps: Annotated[int, typer.Option("--max-steps", min=1, help="episode cap")] = 2000,
              condition: Annotated[str, typer.Option("--condition", help="clean | noisy-update | damage | delete-input:<i>")] = "clean",
-             weights: WeightsOpt = Weights.final,
-             gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here")] = None,
-             seed: Annotated[int, typer.Option("--seed", min=0, help="evaluation seed")] = 0,
+             weights: Annotated[EvalWeights, typer.Option("--weights", help="final (end of training), best (best validation point) or both")] = EvalWeights.both,
+             gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here (the best weights when both)")] = None,
+             eval_seed: EvalSeedOpt = 0,
              results: ResultsOpt = Path("results")) -> None:
     """Evaluate a trained controller under a robustness condition; store and print the scores.
 
-    The episodes are added to the run folder's robustness.parquet, keyed by weights, condition,
-    seed, episodes, max steps and code version: earlier rows are never replaced, and an evaluation
-    already stored is shown, not run again. An episode's score depends on its seed alone.
+    By default both the final weights and the best ones (best validation point) are evaluated:
+    a DDQN run's final weights can be far worse than its best. The episodes are added to the run
+    folder's robustness.parquet, keyed by weights, condition, eval seed, episodes, max steps and
+    code version: earlier rows are never replaced, and an evaluation already stored is shown, not
+    run again. An episode's score depends on its seed alone. Examples:
+    `ncactl evaluate results/runs/experiment=table3/variant=implicit/seed=3`,
+    `ncactl evaluate RUN --weights best --condition damage --episodes 20 --gif run.gif`.
     """
     from ncactl.evaluation_command import evaluate_run
+    from ncactl.store import ensure_writable_file
 
-    try:
-        table, added = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
-                                    weights=weights.value, gif=gif, seed=seed)
-    except (StoreError, ValueError, SpecError) as error:
-        fail(str(error))
-    if not added:
-        console.print("already stored (same weights, condition, seed, episodes, max steps and code version): "
-                      "showing the stored episodes", highlight=False)
-    out = Table(title=f"{run}: {condition}")
-    for column in table.columns:
-        out.add_column(str(column))
-    for row in table.itertuples(index=False):
-        out.add_row(*(f"{v:.1f}" if isinstance(v, float) else str(v) for v in row))
+    chosen = ["final", "best"] if weights == EvalWeights.both else [weights.value]
+    if gif is not None:
+        try:
+            ensure_writable_file(gif)  # before any episode runs, for either weights
+        except StoreError as error:
+            fail(str(error))
+    out = Table(title=f"{run}: {condition}, eval seed {eval_seed}")
+    for which in chosen:
+        try:
+            table, added = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
+                                        weights=which, gif=gif if which == chosen[-1] else None, seed=eval_seed)
+        except (StoreError, ValueError, SpecError) as error:
+            fail(str(error))
+        if not added:
+            console.print(f"{which} weights: already stored (same condition, seed, episodes, max steps and code "
+                          f"version): showing the stored episodes", highlight=False)
+        if not out.columns:
+            for column in ["weights", *table.columns]:
+                out.add_column(str(column))
+        for row in table.itertuples(index=False):
+            out.add_row(which, *(f"{v:.1f}" if isinstance(v, float) else str(v) for v in row))
     Console().print(out)
 
 
@@ -329,7 +350,7 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
 def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training or a control run), or a run id")],
           samples: Annotated[int, typer.Option("--samples", min=16, help="random observations (fresh lattices)")] = 512,
           weights: WeightsOpt = Weights.final,
-          seed: Annotated[int, typer.Option("--seed", min=0, help="seed of observations, lattices and fire masks")] = 0,
+          eval_seed: Annotated[int, typer.Option("--eval-seed", "--seed", min=0, help="seed of observations, lattices and fire masks (--seed: an old name for it)")] = 0,
           results: ResultsOpt = Path("results")) -> None:
     """How much of the observation the output cells carry: R^2 of a linear fit, stored in reach.parquet.
 
@@ -343,7 +364,7 @@ def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training 
     from ncactl.evaluation_command import REACH_KEYS, reach_of_run
 
     try:
-        row, added = reach_of_run(run, Store(results), samples=samples, weights=weights.value, seed=seed)
+        row, added = reach_of_run(run, Store(results), samples=samples, weights=weights.value, seed=eval_seed)
     except (StoreError, ValueError, SpecError) as error:
         fail(str(error))
     if not added:

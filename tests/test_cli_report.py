@@ -68,3 +68,20 @@ def test_version_and_short_help() -> None:
     for args in (["-h"], ["report", "-h"], ["criticality", "-h"]):
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 0 and "Usage" in result.output, args
+
+
+def test_evaluate_stores_and_shows_final_and_best_weights_by_default(tiny_file: Path, tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    store = Store(tmp_path / "results", "smoke")
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", variants=["implicit"]), store)
+    folder = store.run_folders()[0]
+    args = ["evaluate", str(folder), "--episodes", "2", "--max-steps", "20", "--eval-seed", "5", "--results", str(store.root)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "final" in result.output and "best" in result.output and "eval seed 5" in result.output
+    rows = pq.read_table(folder / "robustness.parquet").to_pandas()
+    assert sorted(rows.groupby("weights").size().items()) == [("best", 2), ("final", 2)]
+    assert set(rows["eval_seed"]) == {5}
+    only = CliRunner().invoke(app, [*args[:-2], "--weights", "final", "--results", str(store.root)])
+    assert only.exit_code == 0 and "already stored" in only.output and "best" not in only.output.split("eval seed 5")[1]

@@ -25,7 +25,7 @@ from ncactl import mirror
 from ncactl.cli import app
 from ncactl.protocol import expand, run_jobs
 from ncactl.specs import deep_merge, load_experiments
-from ncactl.store import CODE_VERSION, Store, mirror_to_mlflow
+from ncactl.store import CODE_VERSION, RENAMED_COLUMNS, Store, mirror_to_mlflow
 from tests.test_protocol import CHILD_ENV, NCACTL, TINY_FILE, run_ncactl
 
 SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 40}}})
@@ -285,7 +285,7 @@ def test_evaluate_and_reach_on_a_copy_of_a_committed_run_keep_every_earlier_row(
 
     def assert_earlier_rows_in_place(name: str) -> None:
         now = rows(name)
-        old = before[name]
+        old = before[name].rename(columns=RENAMED_COLUMNS)  # reach's seed is eval_seed now (issue 24)
         pd.testing.assert_frame_equal(now.iloc[:len(old)][list(old.columns)], old, check_dtype=False)
 
     evaluation = ("evaluate", "--weights", "best", "--episodes", "3", "--max-steps", "30")
