@@ -22,7 +22,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table  # noqa: E402
 
 from ncactl.specs import SpecError, load_experiments  # noqa: E402
-from ncactl.store import FULL_SCALE, Store, StoreError  # noqa: E402
+from ncactl.store import FULL_SCALE, Store, StoreError, scale_suffix  # noqa: E402
 
 HELP = {"help_option_names": ["-h", "--help"]}
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, context_settings=HELP,
@@ -112,6 +112,19 @@ def root(ctx: typer.Context,
         raise typer.Exit()
 
 
+def experiment_names(path: Path = Path("experiments.yaml")) -> str:
+    """The experiment names of ``path`` (else of the repository's experiments.yaml), for help texts;
+    "" when neither can be read (help must never fail)."""
+    import yaml
+
+    for candidate in (path, Path(__file__).resolve().parents[1] / "experiments.yaml"):
+        try:
+            return ", ".join(yaml.safe_load(candidate.read_text())["experiments"])
+        except (OSError, KeyError, TypeError, yaml.YAMLError):
+            continue
+    return ""
+
+
 def fail(message: str, code: int = 2) -> None:
     console.print(f"[bold red]error:[/] {message}", soft_wrap=True, highlight=False)
     raise typer.Exit(code)
@@ -169,7 +182,8 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
             raise typer.Exit(EXIT_STATUS) from None
     if not no_mlflow:
         mirror(store, mlflow_uri, quiet)
-    console.print(f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
+    console.print(f"{', '.join(experiment_names)}{scale_suffix(scale)}: "
+                  f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
                   f"{summary.count('busy')} held by another process, {summary.count('failed')} failed")
     for outcome in summary.failed:
         console.print(f"  [red]failed[/] {outcome.job}: {outcome.reason}")
@@ -178,7 +192,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 
 
 @app.command()
-def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in experiments.yaml")],
+def pretrain(experiment: Annotated[str, typer.Argument(help=f"experiment name in experiments.yaml: {experiment_names() or 'e.g. pretraining'}")],
              seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
              experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
              workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
@@ -197,7 +211,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
 
 
 @app.command()
-def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. table3")],
+def train(experiment: Annotated[str, typer.Argument(help=f"experiment name in experiments.yaml: {experiment_names() or 'e.g. table3'}")],
           seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
           workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,

@@ -85,3 +85,9 @@ def test_evaluate_stores_and_shows_final_and_best_weights_by_default(tiny_file: 
     assert set(rows["eval_seed"]) == {5}
     only = CliRunner().invoke(app, [*args[:-2], "--weights", "final", "--results", str(store.root)])
     assert only.exit_code == 0 and "already stored" in only.output and "best" not in only.output.split("eval seed 5")[1]
+
+
+def test_train_help_lists_the_experiments() -> None:
+    result = CliRunner().invoke(app, ["train", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
+    assert result.exit_code == 0
+    assert all(name in result.output for name in ("pretraining", "table3", "lunarlander")), result.output

@@ -119,7 +119,7 @@ def test_pretrain_of_a_train_experiment_fills_the_cache_and_writes_no_run_folder
     again = runner.invoke(app, ["pretrain", *args])
     assert again.exit_code == 0 and "0 done" in again.output and "2 already done" in again.output
     result = runner.invoke(app, ["train", *args])
-    assert result.exit_code == 0 and "2 done" in result.output, result.output
+    assert result.exit_code == 0 and "table5: 2 done" in result.output, result.output  # the summary names its experiment
     assert sorted(p.name for p in store.cache.iterdir()) == cached
     summaries = [store.manifest(folder)["summary"] for folder in store.run_folders()]
     assert sorted(s["control"] for s in summaries) == ["ddqn", "es"]
