@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-import gymnasium as gym
-import matplotlib
+# frames are rendered off screen (rgb_array): without a display driver of its own, SDL prints
+# "error: XDG_RUNTIME_DIR is invalid or not set", which reads like an ncactl error
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import gymnasium as gym  # noqa: E402
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

@@ -184,7 +184,8 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
         mirror(store, mlflow_uri, quiet)
     console.print(f"{', '.join(experiment_names)}{scale_suffix(scale)}: "
                   f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
-                  f"{summary.count('busy')} held by another process, {summary.count('failed')} failed")
+                  f"{summary.count('busy')} held by another process, {summary.count('failed')} failed",
+                  soft_wrap=True, highlight=False)
     for outcome in summary.failed:
         console.print(f"  [red]failed[/] {outcome.job}: {outcome.reason}")
     if summary.failed:
@@ -234,7 +235,7 @@ def train(experiment: Annotated[str, typer.Argument(help=f"experiment name in ex
 @app.command()
 def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help="the variant without the pre-process")] = False,
            no_post_process: Annotated[bool, typer.Option("--no-post-process", help="the variant without the post-process")] = False,
-           seeds: SeedsOpt = None, scale: ScaleOpt = "full",
+           seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
            force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
@@ -242,11 +243,11 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
     """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
 
     `--no-pre-process --no-post-process` is the old architecture. Example:
-    `ncactl ablate --no-post-process --seeds 10`.
+    `ncactl ablate --no-post-process --seeds 10`, `ncactl ablate --no-pre-process --seed 3`.
     """
     variant = {(False, False): None, (True, False): "new-no-pre-process",
                (False, True): "new-no-post-process", (True, True): "old"}[(no_pre_process, no_post_process)]
-    _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=None,
+    _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
               mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed,
               variants=[variant] if variant else None)
@@ -343,7 +344,8 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
     """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable).
 
     Runs missing from MLflow are added; a run that a stopped sync left partial (or that mirrors an
-    earlier rerun of its job) is deleted and written again.
+    earlier rerun of its job) is deleted and written again. Examples: `ncactl sync`,
+    `ncactl sync --results results-smoke`, then `mlflow ui --backend-store-uri sqlite:///results/mlflow.db`.
     """
     from ncactl.store import ensure_writable_folder
 
@@ -403,7 +405,8 @@ def ising(size: Annotated[list[int], typer.Option("--size", help="lattice size L
           results: ResultsOpt = Path("results")) -> None:
     """Figs. 1-2: correlation length against temperature and C(r) at three temperatures (2D Ising).
 
-    The exact Tc = 2.269 is marked, beside the thesis's 2.18.
+    The exact Tc = 2.269 is marked, beside the thesis's 2.18. Examples: `ncactl criticality ising`,
+    `ncactl criticality ising --size 16 --temperatures 2.0,2.27,2.5 --record 500 --replicas 4`.
     """
     from ncactl.ising_command import run_ising
 

@@ -40,8 +40,9 @@ MIRRORED_TAG = "ncactl.mirrored"
 without it (a sync stopped mid-run) or with another time (the job was rerun) is rewritten."""
 
 CURVE_POINTS = 100
-"""Most points per training curve in MLflow (the full curves are ~3 M rows for the committed store:
-17 min and 870 MB; thinned, the mirror takes seconds). Validation curves are never thinned."""
+"""Most points per training curve in MLflow. The full curves of the committed store are ~3.4 M rows
+(a 17.5 min mirror, 871 MB); thinned to 100 points, its 208 runs take ~30 s of CPU and 44-49 MB.
+Validation curves are never thinned."""
 
 KEEP_WHOLE = ("validation/",)
 """Metric prefixes mirrored point for point (few points per run, the curves the tables read)."""
@@ -89,11 +90,10 @@ def quiet_third_party(log_file: Path) -> None:
     handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
     for name in ("mlflow", "alembic"):
         logger = logging.getLogger(name)
-        for old in [h for h in logger.handlers if getattr(h, "ncactl", False)]:
-            logger.removeHandler(old)
-            old.close()
-        handler.ncactl = True  # type: ignore[attr-defined]
-        logger.handlers = [h for h in logger.handlers if getattr(h, "ncactl", False)] + [handler]
+        for old in logger.handlers:  # MLflow's terminal handler, or the file of an earlier call
+            if isinstance(old, logging.FileHandler):
+                old.close()
+        logger.handlers = [handler]
         logger.propagate = False
         logger.setLevel(logging.INFO)
 

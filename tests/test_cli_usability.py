@@ -1,4 +1,4 @@
-"""`ncactl report` picks its scale or says which scales have runs; `--version`, `-h` (issue 24)."""
+"""A CLI people enjoy using (issue 24): report picks its scale, evaluate scores both weights, --version, -h, help lists experiments, no third-party noise."""
 
 from __future__ import annotations
 
@@ -91,3 +91,26 @@ def test_train_help_lists_the_experiments() -> None:
     result = CliRunner().invoke(app, ["train", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
     assert result.exit_code == 0
     assert all(name in result.output for name in ("pretraining", "table3", "lunarlander")), result.output
+
+
+def test_a_gif_is_written_without_sdl_noise_on_the_terminal(tiny_file: Path, tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    store = Store(tmp_path / "results", "smoke")
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke", variants=["implicit"]), store)
+    env = {k: v for k, v in os.environ.items() if k not in ("XDG_RUNTIME_DIR", "SDL_VIDEODRIVER")}
+    gif = tmp_path / "episode.gif"
+    done = subprocess.run([sys.executable, "-m", "ncactl.cli", "evaluate", str(store.run_folders()[0]), "--weights",
+                           "final", "--episodes", "1", "--max-steps", "5", "--gif", str(gif), "--results", str(store.root)],
+                          capture_output=True, text=True, env={**env, "OMP_NUM_THREADS": "1"}, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert gif.is_file() and "XDG_RUNTIME_DIR" not in done.stderr + done.stdout, done.stderr
+
+
+@pytest.mark.parametrize("command", [["pretrain"], ["train"], ["ablate"], ["evaluate"], ["report"], ["sync"],
+                                     ["criticality", "ising"], ["criticality", "reach"]], ids=" ".join)
+def test_every_command_help_shows_an_example(command: list[str]) -> None:
+    result = CliRunner().invoke(app, [*command, "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
+    assert result.exit_code == 0 and "Example" in result.output and "ncactl " in result.output, result.output
