@@ -22,13 +22,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table  # noqa: E402
 
 from ncactl.specs import SpecError, load_experiments  # noqa: E402
-from ncactl.store import Store, StoreError  # noqa: E402
+from ncactl.store import FULL_SCALE, Store, StoreError, scale_suffix  # noqa: E402
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+HELP = {"help_option_names": ["-h", "--help"]}
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, context_settings=HELP,
                   help="Train neural cellular automata as robot controllers and reproduce the thesis "
                        "'Critically Pre-Trained NCA as Robot Controllers'. Specs live in experiments.yaml; "
                        "results in results/ (Parquet is the source of truth, MLflow a mirror).")
-criticality_app = typer.Typer(no_args_is_help=True, help="Criticality tools: the Ising validation (Figs. 1-2) and the input reach of a trained NCA.")
+criticality_app = typer.Typer(no_args_is_help=True, context_settings=HELP, help="Criticality tools: the Ising validation (Figs. 1-2) and the input reach of a trained NCA.")
 app.add_typer(criticality_app, name="criticality")
 console = Console(stderr=True)
 
@@ -44,6 +45,12 @@ class Weights(StrEnum):
     best = "best"
 
 
+class EvalWeights(StrEnum):
+    final = "final"
+    best = "best"
+    both = "both"
+
+
 ExperimentsOpt = Annotated[Path, typer.Option("--experiments", help="experiment spec file")]
 ResultsOpt = Annotated[Path, typer.Option("--results", help="results directory (the store)")]
 ScaleOpt = Annotated[str, typer.Option("--scale", help="named scale from experiments.yaml: smoke | full | long | full-lattices4")]
@@ -57,8 +64,65 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
 MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
 VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
 WeightsOpt = Annotated[Weights, typer.Option("--weights", help="final (end of training) or best (best validation point)")]
+EvalSeedOpt = Annotated[int, typer.Option("--eval-seed", "--seed", min=0,
+                                          help="evaluation seed: draws the episodes, never a run seed (--seed: an old name for it)")]
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
 SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
+
+
+def mirror(store: Store, uri: str | None, quiet: bool = False) -> int:
+    """Bring the MLflow mirror level with a progress bar; print its warning, if any; return the
+    number of runs written."""
+    from ncactl.store import mirror_to_mlflow
+
+    with Progress(TextColumn("MLflow mirror"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, disable=quiet or not console.is_terminal, transient=True) as bar:
+        task = bar.add_task("mirror", total=None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            written = mirror_to_mlflow(store, uri, progress=lambda done, total: bar.update(task, completed=done, total=total))
+    for warning in caught:
+        if "MLflow mirror" in str(warning.message):
+            console.print(f"[yellow]warning:[/] {warning.message}", soft_wrap=True, highlight=False)
+    return written
+
+
+def version_text() -> str:
+    """``ncactl <package version> (code version <CODE_VERSION>, commit <git commit>)``."""
+    from importlib import metadata
+
+    from ncactl.store import CODE_VERSION, git_commit
+
+    try:
+        package = metadata.version("ncactl")
+    except metadata.PackageNotFoundError:
+        package = "unknown"
+    return f"ncactl {package} (code version {CODE_VERSION}, commit {git_commit()[:12]})"
+
+
+@app.callback(invoke_without_command=True)
+def root(ctx: typer.Context,
+         version: Annotated[bool, typer.Option("--version", is_eager=True, help="print the version and exit")] = False) -> None:
+    """Train neural cellular automata as robot controllers and reproduce the thesis."""
+    if version:
+        print(version_text())
+        raise typer.Exit()
+    if ctx.invoked_subcommand is None:
+        print(ctx.get_help())
+        raise typer.Exit()
+
+
+def experiment_names(path: Path = Path("experiments.yaml")) -> str:
+    """The experiment names of ``path`` (else of the repository's experiments.yaml), for help texts;
+    "" when neither can be read (help must never fail)."""
+    import yaml
+
+    for candidate in (path, Path(__file__).resolve().parents[1] / "experiments.yaml"):
+        try:
+            return ", ".join(yaml.safe_load(candidate.read_text())["experiments"])
+        except (OSError, KeyError, TypeError, yaml.YAMLError):
+            continue
+    return ""
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -73,7 +137,6 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
     """Expand, run and summarise jobs; exit 1 when any failed, 130 when a signal stopped them."""
     from ncactl import protocol
     from ncactl.interrupts import EXIT_STATUS, Interrupted
-    from ncactl.store import mirror_to_mlflow
 
     if seeds is not None and seed is not None:
         fail("give --seeds or --seed, not both")
@@ -118,14 +181,11 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
                           soft_wrap=True, highlight=False)
             raise typer.Exit(EXIT_STATUS) from None
     if not no_mlflow:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            mirror_to_mlflow(store, mlflow_uri)
-        for warning in caught:
-            if "MLflow mirror" in str(warning.message):
-                console.print(f"[yellow]warning:[/] {warning.message}")
-    console.print(f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
-                  f"{summary.count('busy')} held by another process, {summary.count('failed')} failed")
+        mirror(store, mlflow_uri, quiet)
+    console.print(f"{', '.join(experiment_names)}{scale_suffix(scale)}: "
+                  f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
+                  f"{summary.count('busy')} held by another process, {summary.count('failed')} failed",
+                  soft_wrap=True, highlight=False)
     for outcome in summary.failed:
         console.print(f"  [red]failed[/] {outcome.job}: {outcome.reason}")
     if summary.failed:
@@ -133,7 +193,7 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 
 
 @app.command()
-def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in experiments.yaml")],
+def pretrain(experiment: Annotated[str, typer.Argument(help=f"experiment name in experiments.yaml: {experiment_names() or 'e.g. pretraining'}")],
              seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
              experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
              workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
@@ -152,7 +212,7 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
 
 
 @app.command()
-def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. table3")],
+def train(experiment: Annotated[str, typer.Argument(help=f"experiment name in experiments.yaml: {experiment_names() or 'e.g. table3'}")],
           seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
           workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
@@ -175,7 +235,7 @@ def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. 
 @app.command()
 def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help="the variant without the pre-process")] = False,
            no_post_process: Annotated[bool, typer.Option("--no-post-process", help="the variant without the post-process")] = False,
-           seeds: SeedsOpt = None, scale: ScaleOpt = "full",
+           seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
            force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
@@ -183,11 +243,11 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
     """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
 
     `--no-pre-process --no-post-process` is the old architecture. Example:
-    `ncactl ablate --no-post-process --seeds 10`.
+    `ncactl ablate --no-post-process --seeds 10`, `ncactl ablate --no-pre-process --seed 3`.
     """
     variant = {(False, False): None, (True, False): "new-no-pre-process",
                (False, True): "new-no-post-process", (True, True): "old"}[(no_pre_process, no_post_process)]
-    _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=None,
+    _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
               mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed,
               variants=[variant] if variant else None)
@@ -198,57 +258,84 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
              episodes: Annotated[int, typer.Option("--episodes", min=1, help="episodes")] = 10,
              max_steps: Annotated[int, typer.Option("--max-steps", min=1, help="episode cap")] = 2000,
              condition: Annotated[str, typer.Option("--condition", help="clean | noisy-update | damage | delete-input:<i>")] = "clean",
-             weights: WeightsOpt = Weights.final,
-             gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here")] = None,
-             seed: Annotated[int, typer.Option("--seed", min=0, help="evaluation seed")] = 0,
+             weights: Annotated[EvalWeights, typer.Option("--weights", help="final (end of training), best (best validation point) or both")] = EvalWeights.both,
+             gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here (the best weights when both)")] = None,
+             eval_seed: EvalSeedOpt = 0,
              results: ResultsOpt = Path("results")) -> None:
     """Evaluate a trained controller under a robustness condition; store and print the scores.
 
-    The episodes are added to the run folder's robustness.parquet, keyed by weights, condition,
-    seed, episodes, max steps and code version: earlier rows are never replaced, and an evaluation
-    already stored is shown, not run again. An episode's score depends on its seed alone.
+    By default both the final weights and the best ones (best validation point) are evaluated:
+    a DDQN run's final weights can be far worse than its best. The episodes are added to the run
+    folder's robustness.parquet, keyed by weights, condition, eval seed, episodes, max steps and
+    code version: earlier rows are never replaced, and an evaluation already stored is shown, not
+    run again. An episode's score depends on its seed alone. Examples:
+    `ncactl evaluate results/runs/experiment=table3/variant=implicit/seed=3`,
+    `ncactl evaluate RUN --weights best --condition damage --episodes 20 --gif run.gif`.
     """
     from ncactl.evaluation_command import evaluate_run
+    from ncactl.store import ensure_writable_file
 
-    try:
-        table, added = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
-                                    weights=weights.value, gif=gif, seed=seed)
-    except (StoreError, ValueError, SpecError) as error:
-        fail(str(error))
-    if not added:
-        console.print("already stored (same weights, condition, seed, episodes, max steps and code version): "
-                      "showing the stored episodes", highlight=False)
-    out = Table(title=f"{run}: {condition}")
-    for column in table.columns:
-        out.add_column(str(column))
-    for row in table.itertuples(index=False):
-        out.add_row(*(f"{v:.1f}" if isinstance(v, float) else str(v) for v in row))
+    chosen = ["final", "best"] if weights == EvalWeights.both else [weights.value]
+    if gif is not None:
+        try:
+            ensure_writable_file(gif)  # before any episode runs, for either weights
+        except StoreError as error:
+            fail(str(error))
+    out = Table(title=f"{run}: {condition}, eval seed {eval_seed}")
+    for which in chosen:
+        try:
+            table, added = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
+                                        weights=which, gif=gif if which == chosen[-1] else None, seed=eval_seed)
+        except (StoreError, ValueError, SpecError) as error:
+            fail(str(error))
+        if not added:
+            console.print(f"{which} weights: already stored (same condition, seed, episodes, max steps and code "
+                          f"version): showing the stored episodes", highlight=False)
+        if not out.columns:
+            for column in ["weights", *table.columns]:
+                out.add_column(str(column))
+        for row in table.itertuples(index=False):
+            out.add_row(which, *(f"{v:.1f}" if isinstance(v, float) else str(v) for v in row))
     Console().print(out)
 
 
 @app.command()
-def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default <results>/report)")] = None,
-           scale: Annotated[str, typer.Option("--scale", help="the scale whose seeds count as expected")] = "full",
+def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default: <results>/report at scale full, <results>/scales/<scale>/report at any other)")] = None,
+           scale: Annotated[str | None, typer.Option("--scale", help="the scale to report, whose seeds count as expected (default: full, or the one scale that has runs)")] = None,
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
+           allow_empty: Annotated[bool, typer.Option("--allow-empty", help="render a report with no runs instead of exiting 2")] = False,
            sync_mlflow: Annotated[bool, typer.Option("--sync-mlflow/--no-sync-mlflow", help="bring the MLflow mirror level")] = True,
            mlflow_uri: MlflowOpt = None) -> None:
-    """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store."""
-    from ncactl.report_command import build_report
+    """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store.
+
+    Without --scale: scale full, or the only scale that has runs; when several others have runs,
+    or none has, it exits 2 and names the scales that have runs. Examples: `ncactl report`,
+    `ncactl report --results results-smoke --scale smoke --no-sync-mlflow`.
+    """
+    from ncactl.report_command import build_report, pick_scale, report_folder
     from ncactl.store import ensure_writable_folder
 
-    store = Store(results, scale)
     try:
-        out = out or store.runs.parent / "report"  # <results>/report at scale full
+        specs = load_experiments(experiments)
+        if scale is not None and scale not in specs.scale_names:
+            raise SpecError(f"unknown scale {scale!r}; known: {', '.join(specs.scale_names)}")
+        if not results.is_dir():
+            raise StoreError(f"no results directory {results}")
+        if out is None:  # the report goes into the results directory: it must be writable
+            ensure_writable_folder(results, f"results directory {results} is not writable")
+        chosen = pick_scale(results, scale, allow_empty=allow_empty)
+        if scale is None and chosen != FULL_SCALE:
+            console.print(f"no runs at scale {FULL_SCALE}: reporting scale {chosen}", highlight=False)
+        store = Store(results, chosen)
+        out = out or report_folder(store)
         ensure_writable_folder(out, f"report folder {out} is not writable")
-        path, problems = build_report(store, load_experiments(experiments), out, scale)
+        path, problems = build_report(store, specs, out, chosen)
     except (SpecError, StoreError) as error:
         fail(str(error))
     for problem in problems:
         console.print(f"[yellow]skipped unreadable file:[/] {problem}")
     if sync_mlflow:
-        from ncactl.store import mirror_to_mlflow
-
-        mirror_to_mlflow(Store(results), mlflow_uri)
+        mirror(Store(results), mlflow_uri)
     console.print(f"report written: {path}")
 
 
@@ -257,9 +344,10 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
     """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable).
 
     Runs missing from MLflow are added; a run that a stopped sync left partial (or that mirrors an
-    earlier rerun of its job) is deleted and written again.
+    earlier rerun of its job) is deleted and written again. Examples: `ncactl sync`,
+    `ncactl sync --results results-smoke`, then `mlflow ui --backend-store-uri sqlite:///results/mlflow.db`.
     """
-    from ncactl.store import ensure_writable_folder, mirror_to_mlflow
+    from ncactl.store import ensure_writable_folder
 
     if not results.is_dir():
         fail(f"no results directory {results}")
@@ -268,15 +356,17 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
             ensure_writable_folder(results, f"results directory {results} is not writable (the MLflow mirror lives there)")
         except StoreError as error:
             fail(str(error))
-    added = mirror_to_mlflow(Store(results), mlflow_uri)
-    console.print(f"{added} runs mirrored to MLflow")
+    added = mirror(Store(results), mlflow_uri)
+    console.print(f"{added} runs mirrored to MLflow (artifacts and MLflow's log beside its database; "
+                  f"`mlflow ui --backend-store-uri {mlflow_uri or f'sqlite:///{results}/mlflow.db'}`)",
+                  soft_wrap=True, highlight=False)
 
 
 @criticality_app.command("reach")
 def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training or a control run), or a run id")],
           samples: Annotated[int, typer.Option("--samples", min=16, help="random observations (fresh lattices)")] = 512,
           weights: WeightsOpt = Weights.final,
-          seed: Annotated[int, typer.Option("--seed", min=0, help="seed of observations, lattices and fire masks")] = 0,
+          eval_seed: Annotated[int, typer.Option("--eval-seed", "--seed", min=0, help="seed of observations, lattices and fire masks (--seed: an old name for it)")] = 0,
           results: ResultsOpt = Path("results")) -> None:
     """How much of the observation the output cells carry: R^2 of a linear fit, stored in reach.parquet.
 
@@ -290,7 +380,7 @@ def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training 
     from ncactl.evaluation_command import REACH_KEYS, reach_of_run
 
     try:
-        row, added = reach_of_run(run, Store(results), samples=samples, weights=weights.value, seed=seed)
+        row, added = reach_of_run(run, Store(results), samples=samples, weights=weights.value, seed=eval_seed)
     except (StoreError, ValueError, SpecError) as error:
         fail(str(error))
     if not added:
@@ -315,7 +405,8 @@ def ising(size: Annotated[list[int], typer.Option("--size", help="lattice size L
           results: ResultsOpt = Path("results")) -> None:
     """Figs. 1-2: correlation length against temperature and C(r) at three temperatures (2D Ising).
 
-    The exact Tc = 2.269 is marked, beside the thesis's 2.18.
+    The exact Tc = 2.269 is marked, beside the thesis's 2.18. Examples: `ncactl criticality ising`,
+    `ncactl criticality ising --size 16 --temperatures 2.0,2.27,2.5 --record 500 --replicas 4`.
     """
     from ncactl.ising_command import run_ising
 

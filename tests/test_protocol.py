@@ -120,7 +120,7 @@ def test_pretrain_of_a_train_experiment_fills_the_cache_and_writes_no_run_folder
     again = runner.invoke(app, ["pretrain", *args])
     assert again.exit_code == 0 and "0 done" in again.output and "2 already done" in again.output
     result = runner.invoke(app, ["train", *args])
-    assert result.exit_code == 0 and "2 done" in result.output, result.output
+    assert result.exit_code == 0 and "table5: 2 done" in result.output, result.output  # the summary names its experiment
     assert sorted(p.name for p in store.cache.iterdir()) == cached
     summaries = [store.manifest(folder)["summary"] for folder in store.run_folders()]
     assert sorted(s["control"] for s in summaries) == ["ddqn", "es"]
@@ -207,7 +207,7 @@ def test_evaluate_conditions_store_rows_and_gif(tiny_file: Path, tmp_path: Path)
         assert result.exit_code == 0, result.output
     rows = pd.read_parquet(folder / "robustness.parquet")
     assert sorted(rows["condition"].unique()) == ["clean", "damage", "delete-input:2", "noisy-update"]
-    assert (rows.groupby("condition").size() == 2).all()
+    assert (rows.groupby(["condition", "weights"]).size() == 2).all() and set(rows["weights"]) == {"final", "best"}  # both by default
     result = runner.invoke(app, ["evaluate", str(folder), "--condition", "delete-input:9", "--results", str(store.root)])
     assert result.exit_code == 2 and "delete-input" in result.output
     gif = tmp_path / "episode.gif"
