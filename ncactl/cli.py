@@ -10,6 +10,7 @@ import dataclasses
 import os
 import sys
 import warnings
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -31,19 +32,33 @@ criticality_app = typer.Typer(no_args_is_help=True, help="Criticality tools: the
 app.add_typer(criticality_app, name="criticality")
 console = Console(stderr=True)
 
+
+
+class Backend(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+class Weights(StrEnum):
+    final = "final"
+    best = "best"
+
+
 ExperimentsOpt = Annotated[Path, typer.Option("--experiments", help="experiment spec file")]
 ResultsOpt = Annotated[Path, typer.Option("--results", help="results directory (the store)")]
 ScaleOpt = Annotated[str, typer.Option("--scale", help="named scale from experiments.yaml: smoke | full | long | full-lattices4")]
 SeedsOpt = Annotated[int | None, typer.Option("--seeds", min=1, help="run seeds 0..N-1 (default: the spec's)")]
 SeedOpt = Annotated[int | None, typer.Option("--seed", min=0, help="run this one seed")]
 WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="parallel jobs (one torch thread each)")]
-BackendOpt = Annotated[str, typer.Option("--backend", help="local | ray")]
+BackendOpt = Annotated[Backend, typer.Option("--backend", help="where jobs run: a local process pool or Ray")]
 RayOpt = Annotated[str | None, typer.Option("--ray-address", help="join this Ray cluster (default: local)")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="rerun jobs that are already done")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
 MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
 VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
+WeightsOpt = Annotated[Weights, typer.Option("--weights", help="final (end of training) or best (best validation point)")]
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
+SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -53,16 +68,16 @@ def fail(message: str, code: int = 2) -> None:
 
 def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, scale: str, seeds: int | None,
               seed: int | None, workers: int, backend: str, ray_address: str | None, force: bool, quiet: bool,
-              mlflow_uri: str | None, no_mlflow: bool, stage: str | None = None,
+              mlflow_uri: str | None, no_mlflow: bool, skip_failed: bool = False, stage: str | None = None,
               variants: list[str] | None = None) -> None:
-    """Expand, run and summarise jobs; exit 1 when any failed."""
+    """Expand, run and summarise jobs; exit 1 when any failed, 130 when a signal stopped them."""
     from ncactl import protocol
+    from ncactl.interrupts import EXIT_STATUS, Interrupted
     from ncactl.store import mirror_to_mlflow
 
     if seeds is not None and seed is not None:
         fail("give --seeds or --seed, not both")
-    if backend not in ("local", "ray"):
-        fail(f"--backend must be local or ray, not {backend!r}")
+    backend = Backend(backend).value
     try:
         specs = load_experiments(experiments)
         jobs = protocol.expand(specs, experiment_names, scale=scale, seeds=seeds, seed=seed, variants=variants)
@@ -92,9 +107,16 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 
         try:
             summary = protocol.run_jobs(jobs, store, workers=workers, backend=backend, ray_address=ray_address,
-                                        force=force, on_outcome=on_outcome, progress=on_progress)
+                                        force=force, skip_failed=skip_failed, on_outcome=on_outcome,
+                                        progress=on_progress)
         except (StoreError, RuntimeError) as error:
             fail(str(error))
+        except Interrupted as stop:
+            bar.stop()
+            console.print(f"interrupted: {stop.done} done, {stop.not_started} not started ({stop}: nothing "
+                          f"is stored for the jobs in flight; the same command runs the {stop.not_started})",
+                          soft_wrap=True, highlight=False)
+            raise typer.Exit(EXIT_STATUS) from None
     if not no_mlflow:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -114,9 +136,9 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in experiments.yaml")],
              seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
              experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-             workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+             workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
              force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
+             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
     """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
 
     Weights are cached by a content hash, so `ncactl train` reuses them. For a train experiment
@@ -126,26 +148,28 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, stage="pretrain", variants=variant)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, stage="pretrain", variants=variant)
 
 
 @app.command()
 def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. table3")],
           seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-          workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+          workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
           force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None) -> None:
+          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
     """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
 
-    Finished jobs are skipped (same run id); `--force` reruns them. A job whose training is
+    Finished jobs are skipped (same run id); `--force` reruns them; jobs stored as failed run
+    again unless `--skip-failed`. Ctrl-C (or SIGTERM) stops at once, stores nothing for the jobs in
+    flight and exits 130; the same command then runs what is missing. A job whose training is
     already stored under another experiment (Table I "new" is Table III "standard") is reused:
     its run folder is copied, not trained again. Examples:
     `ncactl train table3 --seeds 10 --workers 2`, `ncactl train table5 --variant es --seed 0`.
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, variants=variant)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, variants=variant)
 
 
 @app.command()
@@ -153,9 +177,9 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
            no_post_process: Annotated[bool, typer.Option("--no-post-process", help="the variant without the post-process")] = False,
            seeds: SeedsOpt = None, scale: ScaleOpt = "full",
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-           workers: WorkersOpt = 1, backend: BackendOpt = "local", ray_address: RayOpt = None,
+           workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
            force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-           no_mlflow: NoMirrorOpt = False) -> None:
+           no_mlflow: NoMirrorOpt = False, skip_failed: SkipFailedOpt = False) -> None:
     """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
 
     `--no-pre-process --no-post-process` is the old architecture. Example:
@@ -165,7 +189,8 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
                (False, True): "new-no-post-process", (True, True): "old"}[(no_pre_process, no_post_process)]
     _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=None,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, variants=[variant] if variant else None)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed,
+              variants=[variant] if variant else None)
 
 
 @app.command()
@@ -173,18 +198,26 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
              episodes: Annotated[int, typer.Option("--episodes", min=1, help="episodes")] = 10,
              max_steps: Annotated[int, typer.Option("--max-steps", min=1, help="episode cap")] = 2000,
              condition: Annotated[str, typer.Option("--condition", help="clean | noisy-update | damage | delete-input:<i>")] = "clean",
-             weights: Annotated[str, typer.Option("--weights", help="final | best")] = "final",
+             weights: WeightsOpt = Weights.final,
              gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here")] = None,
              seed: Annotated[int, typer.Option("--seed", min=0, help="evaluation seed")] = 0,
              results: ResultsOpt = Path("results")) -> None:
-    """Evaluate a trained controller under a robustness condition; store and print the scores."""
+    """Evaluate a trained controller under a robustness condition; store and print the scores.
+
+    The episodes are added to the run folder's robustness.parquet, keyed by weights, condition,
+    seed, episodes, max steps and code version: earlier rows are never replaced, and an evaluation
+    already stored is shown, not run again. An episode's score depends on its seed alone.
+    """
     from ncactl.evaluation_command import evaluate_run
 
     try:
-        table = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
-                             weights=weights, gif=gif, seed=seed)
+        table, added = evaluate_run(run, Store(results), episodes=episodes, max_steps=max_steps, condition=condition,
+                                    weights=weights.value, gif=gif, seed=seed)
     except (StoreError, ValueError, SpecError) as error:
         fail(str(error))
+    if not added:
+        console.print("already stored (same weights, condition, seed, episodes, max steps and code version): "
+                      "showing the stored episodes", highlight=False)
     out = Table(title=f"{run}: {condition}")
     for column in table.columns:
         out.add_column(str(column))
@@ -201,9 +234,13 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
            mlflow_uri: MlflowOpt = None) -> None:
     """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store."""
     from ncactl.report_command import build_report
+    from ncactl.store import ensure_writable_folder
 
+    store = Store(results, scale)
     try:
-        path, problems = build_report(Store(results, scale), load_experiments(experiments), out, scale)
+        out = out or store.runs.parent / "report"  # <results>/report at scale full
+        ensure_writable_folder(out, f"report folder {out} is not writable")
+        path, problems = build_report(store, load_experiments(experiments), out, scale)
     except (SpecError, StoreError) as error:
         fail(str(error))
     for problem in problems:
@@ -217,9 +254,20 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
 
 @app.command()
 def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) -> None:
-    """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable)."""
-    from ncactl.store import mirror_to_mlflow
+    """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable).
 
+    Runs missing from MLflow are added; a run that a stopped sync left partial (or that mirrors an
+    earlier rerun of its job) is deleted and written again.
+    """
+    from ncactl.store import ensure_writable_folder, mirror_to_mlflow
+
+    if not results.is_dir():
+        fail(f"no results directory {results}")
+    if mlflow_uri is None:  # the default mirror lives in the results directory
+        try:
+            ensure_writable_folder(results, f"results directory {results} is not writable (the MLflow mirror lives there)")
+        except StoreError as error:
+            fail(str(error))
     added = mirror_to_mlflow(Store(results), mlflow_uri)
     console.print(f"{added} runs mirrored to MLflow")
 
@@ -227,7 +275,7 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
 @criticality_app.command("reach")
 def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training or a control run), or a run id")],
           samples: Annotated[int, typer.Option("--samples", min=16, help="random observations (fresh lattices)")] = 512,
-          weights: Annotated[str, typer.Option("--weights", help="final | best")] = "final",
+          weights: WeightsOpt = Weights.final,
           seed: Annotated[int, typer.Option("--seed", min=0, help="seed of observations, lattices and fire masks")] = 0,
           results: ResultsOpt = Path("results")) -> None:
     """How much of the observation the output cells carry: R^2 of a linear fit, stored in reach.parquet.
@@ -236,17 +284,22 @@ def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training 
     output cells' information channels on them. Near 1: a readout can act on the input; near 0
     (chance is about n_obs / samples): the output cells are blind to it. Example:
     `ncactl criticality reach results/runs/experiment=pretraining/variant=explicit/seed=0`.
+    Rows are added beside the stored ones (keyed by weights, samples, seed, code version), never
+    replaced; a setting already stored is shown, not computed again.
     """
-    from ncactl.evaluation_command import reach_of_run
+    from ncactl.evaluation_command import REACH_KEYS, reach_of_run
 
     try:
-        row = reach_of_run(run, Store(results), samples=samples, weights=weights, seed=seed)
+        row, added = reach_of_run(run, Store(results), samples=samples, weights=weights.value, seed=seed)
     except (StoreError, ValueError, SpecError) as error:
         fail(str(error))
-    out = Table(title=f"{run}: input reach ({weights} weights, {samples} samples)")
+    if not added:
+        console.print("already stored (same weights, samples, seed and code version): showing the stored row",
+                      highlight=False)
+    out = Table(title=f"{run}: input reach ({weights.value} weights, {samples} samples)")
     out.add_column("measure")
     out.add_column("value", justify="right")
-    for column in (c for c in row.columns if c not in ("weights", "samples", "seed")):
+    for column in (c for c in row.columns if c not in REACH_KEYS):
         out.add_row(column, f"{float(row[column].iloc[0]):.3f}")
     Console().print(out)
 
