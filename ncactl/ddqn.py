@@ -153,6 +153,38 @@ def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[
     return index, torch.cat([stored, pooled], dim=1).flatten(0, 1)
 
 
+def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: LatticePool,
+          batch: tuple[Tensor, ...], stored: np.ndarray | None, spec: RunSpec, fire: torch.Generator,
+          step: int) -> tuple[float, float]:
+    """One learning step (module doc, step 2) on a transition batch; returns (TD loss, mean Q taken).
+
+    Args:
+        batch: (obs [B, D], action long [B], reward [B], next_obs [B, D], done [B]);
+        stored: the persistent regime's lattices [B, C, H, W] that preceded each observation, else None.
+    """
+    d, n = spec.ddqn, spec.ddqn.lattices
+    obs, action, reward, next_obs, done = batch
+    index, x = learning_lattices(pool, stored, d)
+    x = x.unsqueeze(1)
+    after_s, q = run_env_step(policy.stacked(), x, obs.repeat_interleave(n, 0).unsqueeze(1), policy, fire)
+    q_taken = q[:, 0].gather(1, action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
+    start = x if d.next_lattice == "same" else after_s
+    q_star = td_targets(policy, target, start.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
+                        reward, done, d.gamma, n, fire)
+    td_loss = td_error_loss(q_taken, q_star, d.td_loss)
+    loss = td_loss + bound_penalty(after_s, spec.nca)
+    if not torch.isfinite(loss):
+        raise records.TrainingDiverged(f"DDQN loss became {float(loss)} at step {step}")
+    optimiser.zero_grad()
+    loss.backward()
+    condition_gradients(policy.parameters(), d)
+    optimiser.step()
+    polyak(target, policy, d.tau)
+    if d.lattice_regime == "pool":
+        pool.put_back(index, after_s[:, 0])
+    return float(td_loss.detach()), float(q_taken.detach().mean())
+
+
 def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                log: records.Log = records.no_log,
                progress: records.Progress = records.no_progress) -> ControlResult:
@@ -211,28 +243,11 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     for step in range(1, d.steps + 1):
         acting_absmax = act(step)
         drawn = memory.sample_index(d.batch, replay)
-        obs, action, reward, next_obs, done = (torch.from_numpy(a) for a in memory.take(drawn))
-        n = d.lattices
-        index, x = learning_lattices(lattices, memory.lattice[drawn] if persistent else None, d)
-        x = x.unsqueeze(1)
-        after_s, q = run_env_step(policy.stacked(), x, obs.repeat_interleave(n, 0).unsqueeze(1), policy, fire)
-        q_taken = q[:, 0].gather(1, action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
-        start = x if d.next_lattice == "same" else after_s
-        q_star = td_targets(policy, target, start.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
-                            reward, done, d.gamma, n, fire)
-        td_loss = td_error_loss(q_taken, q_star, d.td_loss)
-        loss = td_loss + bound_penalty(after_s, spec.nca)
-        if not torch.isfinite(loss):
-            raise records.TrainingDiverged(f"DDQN loss became {float(loss)} at step {step}")
-        optimiser.zero_grad()
-        loss.backward()
-        condition_gradients(policy.parameters(), d)
-        optimiser.step()
-        polyak(target, policy, d.tau)
-        if d.lattice_regime == "pool":
-            lattices.put_back(index, after_s[:, 0])
-        values = {records.TRAIN_TD_LOSS: float(td_loss.detach()), records.TRAIN_EPSILON: epsilon(step, d),
-                  records.TRAIN_Q_MEAN: float(q_taken.detach().mean())}
+        batch = tuple(torch.from_numpy(a) for a in memory.take(drawn))
+        td_loss, q_mean = learn(policy, target, optimiser, lattices, batch,
+                                memory.lattice[drawn] if persistent else None, spec, fire, step)
+        values = {records.TRAIN_TD_LOSS: td_loss, records.TRAIN_EPSILON: epsilon(step, d),
+                  records.TRAIN_Q_MEAN: q_mean}
         if d.lattice_regime != "pool":
             values[records.TRAIN_ACTING_ABSMAX] = acting_absmax
         if step % d.validate_every == 0 or step == d.steps:

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ncactl.layout import io_layout
-from ncactl.seeding import uniform
+from ncactl.seeding import RandomSource, uniform, uniform_steps
 from ncactl.specs import NCASpec
 
 Params = dict[str, Tensor]
@@ -204,6 +204,60 @@ def stack_params(members: list[Params]) -> Params:
 
 
 # ----------------------------------------------------------------------------- forward
+#
+# Lattices of 32 and more are stored cells-last, memory [B, H, W, P, C] under the logical
+# [B, P, C, H, W]: the [B, P*C, H, W] views the 3x3 convolutions see are then channels_last,
+# which oneDNN runs 1.2-1.5x faster (benchmarks/nca_step.py), and a per-cell layer is a plain
+# matmul on the [B*H*W, P, I] rows of that memory. Below 32 lattices per-op overhead dominates and
+# the layout costs more than it gains, so small batches stay contiguous.
+
+CELLS_LAST_FROM = 32
+"""Batches of at least this many lattices are laid out cells-last."""
+
+
+def cells_last(x: Tensor) -> Tensor:
+    """The same lattices [B, P, C, H, W] stored as [B, H, W, P, C] (channels innermost)."""
+    return x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
+
+
+class _CellLinear(torch.autograd.Function):
+    """A per-cell linear layer on the rows [M, I] of channels_last cells: a matmul forward whose
+    backward is the 1x1 convolution's own (``aten.convolution_backward``).
+
+    The matmul's forward is the 1x1 conv's bit for bit and 2-4x faster; its weight gradient
+    would sum the M cells in another order than oneDNN's conv backward, so the backward is the
+    conv's, which keeps every gradient (and the committed pre-training cache) what it was.
+    """
+
+    @staticmethod
+    def forward(ctx, rows: Tensor, weight: Tensor, bias: Tensor, shape: tuple[int, int, int]) -> Tensor:
+        ctx.save_for_backward(rows, weight)
+        ctx.shape = shape
+        return torch.addmm(bias, rows, weight.t())
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        rows, weight = ctx.saved_tensors
+        b, h, w = ctx.shape
+        o, i = weight.shape
+
+        def conv_view(t: Tensor, channels: int) -> Tensor:  # [M, K] rows -> [B, K, H, W] channels_last
+            return t.reshape(b, h, w, channels).permute(0, 3, 1, 2)
+
+        grad_rows, grad_weight, grad_bias = torch.ops.aten.convolution_backward(
+            conv_view(grad.contiguous(), o), conv_view(rows, i), weight.view(o, i, 1, 1), [o], [1, 1], [0, 0],
+            [1, 1], False, [0, 0], 1, list(ctx.needs_input_grad[:3]))
+        if grad_rows is not None:
+            grad_rows = grad_rows.permute(0, 2, 3, 1).reshape(-1, i)
+        return grad_rows, None if grad_weight is None else grad_weight.view(o, i), grad_bias, None
+
+
+def _cell_linear(rows: Tensor, weight: Tensor, bias: Tensor, shape: tuple[int, int, int]) -> Tensor:
+    """rows [M, I] (M = B*H*W cells of ``shape`` (B, H, W)) -> [M, O] with weight [O, I], bias [O]."""
+    if torch.is_grad_enabled() and (rows.requires_grad or weight.requires_grad or bias.requires_grad):
+        return _CellLinear.apply(rows, weight, bias, shape)
+    return torch.addmm(bias, rows, weight.t())
+
 
 def _pointwise(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     """Per-cell linear layer for every population member.
@@ -223,13 +277,39 @@ def _pointwise(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     return out.view(p, o, b, h * w).permute(2, 0, 1, 3).reshape(b, p * o, h, w)
 
 
+def _cell_layers(params: Params, perceived: Tensor) -> Tensor:
+    """The hidden and update layers on the rows of channels_last perceptions.
+
+    Each member's rows are a strided view of the perception memory [B, H, W, P, F], so no
+    member is copied out; the members' updates are stacked at the end.
+
+    Args:
+        perceived: [B, P*F, H, W], channels_last.
+    Returns:
+        dx: [B, P, C_w, H, W], memory [B, H, W, P, C_w] (cells-last, as the lattices).
+    """
+    hidden_w, hidden_b, update_w, update_b = (params[k] for k in ("hidden_w", "hidden_b", "update_w", "update_b"))
+    p, f = hidden_w.shape[0], hidden_w.shape[2]
+    b, _, h, w = perceived.shape
+    rows = perceived.permute(0, 2, 3, 1).reshape(b * h * w, p, f)  # a view
+    deltas = []
+    for k in range(p):
+        hidden = _cell_linear(rows[:, k], hidden_w[k], hidden_b[k], (b, h, w)).relu_()
+        deltas.append(_cell_linear(hidden, update_w[k], update_b[k], (b, h, w)))
+    delta = deltas[0].unsqueeze(1) if p == 1 else torch.stack(deltas, dim=1)  # [B*H*W, P, C_w]
+    return delta.view(b, h, w, p, -1).permute(0, 3, 4, 1, 2)
+
+
 def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
     """f(perceive(x)) for every lattice and population member.
+
+    On cells-last lattices the per-cell layers are matmuls on the cells' rows (:func:`_cell_layers`;
+    under autograd only for P = 1); elsewhere 1x1 convs (P = 1) or batched matmuls.
 
     Args:
         x: [B, P, C, H, W].
     Returns:
-        dx: [B, P, C_w, H, W] with C_w = C - 1 (post-process on) or C.
+        dx: [B, P, C_w, H, W] with C_w = C - 1 (post-process on) or C (its update layer's rows).
     """
     b, p, c, h, w = x.shape
     flat = x.reshape(b, p * c, h, w)
@@ -239,12 +319,15 @@ def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
         padding = 1
     if spec.perception == "learned":
         kernel = params["perceive_w"]
-        perceived = F.relu(F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3),
-                                    params["perceive_b"].reshape(-1), padding=padding, groups=p))
+        perceived = F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3),
+                             params["perceive_b"].reshape(-1), padding=padding, groups=p).relu_()
     else:
         bank = _sobel_bank(c).to(x.dtype).repeat(p, 1, 1, 1)
         perceived = F.conv2d(flat, bank, padding=padding, groups=p * c)
-    hidden = F.relu(_pointwise(perceived, params["hidden_w"], params["hidden_b"]))
+    rows_ok = p == 1 or not torch.is_grad_enabled()
+    if rows_ok and h * w > 1 and perceived.shape[1] > 1 and perceived.is_contiguous(memory_format=torch.channels_last):
+        return _cell_layers(params, perceived)
+    hidden = _pointwise(perceived, params["hidden_w"], params["hidden_b"]).relu_()
     delta = _pointwise(hidden, params["update_w"], params["update_b"])
     return delta.reshape(b, p, -1, h, w)
 
@@ -305,13 +388,33 @@ def clamp_inputs(x: Tensor, vectors: Tensor, positions: Tensor) -> tuple[Tensor,
     return keep, write
 
 
+def _f_params(params: Params, spec: NCASpec) -> Params:
+    """The parameters f runs with: with the post-process, a zero row appended to the update layer,
+    so f writes all C channels, the output channel's update exactly zero (the same numbers as
+    concatenating a zero dx). Built once per step, so each step's gradient reaches the update
+    layer on its own, summed in the order 0.2.0 summed it."""
+    if not spec.post_process:
+        return params
+    weight, bias = params["update_w"], params["update_b"]
+    p, _, i = weight.shape
+    return {**params, "update_w": torch.cat([weight, weight.new_zeros(p, 1, i)], dim=1),
+            "update_b": torch.cat([bias, bias.new_zeros(p, 1)], dim=1)}
+
+
 def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slots: Tensor,
-              spec: NCASpec, steps: int, generator: torch.Generator,
+              spec: NCASpec, steps: int, generator: RandomSource,
               record: list[Tensor] | None = None, update_noise: float = 0.0) -> Tensor:
     """Run ``steps`` NCA steps with the input cells clamped to ``values``.
 
     With the post-process, the first ``steps - 1`` steps apply f to channels 0..C-2 and the last
     step recomputes the output channel; without it, f writes all C channels on every step.
+
+    The clamp ``x * keep + write`` is applied once: afterwards the update mask is zero on the
+    clamped entries, so they keep their value, which is what clamping before every step gives
+    (bit for bit). The fire masks of all steps are drawn in one call, the same numbers in the
+    same order as one draw per step (:func:`ncactl.seeding.uniform_steps`). With ``record`` or
+    ``update_noise`` the steps run one by one as written in METHOD.md: a recorded lattice shows
+    the input cells as updated before the next clamp, and the noise draws interleave with the masks.
 
     Args:
         x: [B, P, C, H, W] lattices; values: [B, P, K] input scalars; positions: long [K] or
@@ -324,30 +427,39 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         the lattices after the steps, [B, P, C, H, W].
     """
     b, p, c, h, w = x.shape
-    if b >= 32:
-        # Store lattices as [B, H, W, P, C] in memory: the [B, P*C, H, W] views the convolutions
-        # see are then channels_last, which oneDNN runs 1.2-1.5x faster (benchmarks/nca_step.py);
-        # below 32 lattices per-op overhead dominates and the layout costs more than it gains.
-        x = x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
+    if b >= CELLS_LAST_FROM:
+        x = cells_last(x)
     keep, write = clamp_inputs(x, input_vectors(params, values, spec, slots), positions)
 
     def clamp(lattice: Tensor) -> Tensor:
         return (lattice.reshape(b, p, c, h * w) * keep + write).reshape(b, p, c, h, w)
 
     f_steps = steps - 1 if spec.post_process else steps
-    for _ in range(f_steps):
+    if record is None and not update_noise:
         x = clamp(x)
-        delta = update_delta(params, x, spec)
+        # keep [B, 1, C, H*W] is 0 on the clamped entries. With the post-process the output
+        # channel's update is zero, so the mask can be per cell; without it the last step's
+        # update reaches the input cells too, as the unclamped result of 0.2.0's last step did.
+        held = keep[:, :, :1] if spec.post_process else keep
+        fire = uniform_steps(f_steps, (b, p, 1, h * w), generator) < spec.fire_rate  # [T, B, P, 1, H*W]
+        masks = fire * held
+        if not spec.post_process:
+            masks[-1] = fire[-1]
+        for mask in masks.view(f_steps, b, p, -1, h, w):
+            x = torch.addcmul(x, update_delta(_f_params(params, spec), x, spec), mask)
+    else:
+        for _ in range(f_steps):
+            x = clamp(x)
+            delta = update_delta(_f_params(params, spec), x, spec)
+            if update_noise:
+                delta = delta + update_noise * (uniform(delta.shape, generator) * 2 - 1)
+            fire = uniform((b, p, 1, h, w), generator) < spec.fire_rate
+            x = torch.addcmul(x, delta, fire.to(x.dtype))
+            if record is not None:
+                record.append(x)
         if spec.post_process:
-            delta = torch.cat([delta, torch.zeros(b, p, 1, h, w, dtype=x.dtype)], dim=2)
-        if update_noise:
-            delta = delta + update_noise * (uniform(delta.shape, generator) * 2 - 1)
-        fire = uniform((b, p, 1, h, w), generator) < spec.fire_rate
-        x = x + delta * fire
-        if record is not None:
-            record.append(x)
+            x = clamp(x)
     if spec.post_process:
-        x = clamp(x)
         x = torch.cat([x[:, :, :-1], post_process(params, x)], dim=2)
         if record is not None:
             record.append(x)

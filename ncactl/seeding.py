@@ -12,6 +12,7 @@ Code that draws from either kind of source calls :func:`uniform`.
 
 from __future__ import annotations
 
+import math
 import zlib
 
 import numpy as np
@@ -127,3 +128,19 @@ def uniform(shape, source: RandomSource) -> torch.Tensor:
     if isinstance(source, EpisodeStreams):
         return source.rand(shape)
     return torch.rand(shape, generator=source)
+
+
+def uniform_steps(steps: int, shape, source: RandomSource) -> torch.Tensor:
+    """``steps`` draws of :func:`uniform` ``(shape, source)`` in one call: [steps, *shape].
+
+    Row t holds exactly the numbers the t-th of ``steps`` consecutive ``uniform(shape, source)``
+    calls would return: a torch generator fills its output in order, and an episode stream hands
+    each episode its next numbers in order, so drawing in bulk changes no stream.
+    """
+    shape = tuple(shape)
+    if not isinstance(source, EpisodeStreams):
+        return torch.rand((steps, *shape), generator=source)
+    if steps == 0:
+        return torch.empty((0, *shape))
+    bulk = source.rand((len(source), steps * math.prod(shape) // len(source)))  # [E, steps * count]
+    return bulk.view(len(source), steps, -1).transpose(0, 1).reshape(steps, *shape)
