@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         log()
         log(f"== {title} " + "=" * max(0, 86 - len(title)))
 
+    peak = None
     if "nca" in chosen:
         section("1. matmul peak and NCA step throughput")
         nca_spec = full.nca
@@ -126,15 +127,17 @@ def main(argv: list[str] | None = None) -> int:
         details["population"] = info
 
     if "ddqn" in chosen:
-        section("3. DDQN optimisation step: lattices folded into the batch vs a loop over them")
-        rows, info = ddqn_step.run(full, reps=min(reps, 5), with_profile=not args.no_profile)
-        log(f"{info['shape']}; equality (fire_rate 1.0, same lattices): {info['equality']}")
+        section("3. DDQN learning step at the defaults: ncactl vs the frozen 0.2.0 step")
+        if "nca" not in chosen:
+            peak, _ = nca_step.matmul_peak()
+        rows, info = ddqn_step.run(full, reps=min(reps, 5), with_profile=not args.no_profile, peak_gflops=peak)
+        log(f"{info['shape']}; {info['step_gflop']:.1f} GFLOP per step; equality with 0.2.0: {info['equality']}")
         log(f"during the runs: {load_line(info['other_cores_busy'])}")
         log(table(rows, "DDQN step"))
         if "profile" in info:
             prof = info["profile"]
-            log(f"profile of the folded step (ncactl as is; {prof['step_ms_under_profiler']:.0f} ms per step under "
-                "the profiler, top-level ranges, children included):")
+            log(f"profile of ncactl's step ({prof['step_ms_under_profiler']:.0f} ms per step under the profiler, "
+                "self time by operator group):")
             for key, share in prof["fractions"].items():
                 log(f"  {100 * share:5.1f}%  {key}")
             log("top operators by self CPU time:")

@@ -149,3 +149,32 @@ def learning_step(policy, target, optimiser, pool, batch, d, spec, fire: torch.G
             param.lerp_(policy.params[name], d.tau)
     pool.put_back(index, after_s[:, 0])
     return float(td_loss.detach())
+
+
+@torch.no_grad()
+def validation(params: Params, nca, seeds, max_steps: int, generator: torch.Generator, env, scale) -> list[int]:
+    """0.2.0's validation loop for one parameter set: E episodes in a batch, finished ones dropped.
+
+    Args:
+        seeds: int [E] reset seeds; env: a batched CartPole for E episodes (``ncactl.envs``);
+        scale: observations [n, D] -> scaled float32 [n, D].
+    Returns:
+        the E episode lengths.
+    """
+    spec = nca.spec
+    obs = env.reset(seeds)
+    x = (torch.rand(len(seeds), spec.channels, spec.height, spec.width, generator=generator) * 2 - 1) * spec.init_range
+    x = x.unsqueeze(1)
+    running = torch.arange(len(seeds))
+    actions = torch.zeros(len(seeds), dtype=torch.long).numpy()
+    for _ in range(max_steps):
+        scaled = torch.from_numpy(scale(obs[running.numpy()])).unsqueeze(1)
+        x, q = run_env_step(params, x, scaled, nca, generator)
+        actions[running.numpy()] = q[:, 0].argmax(dim=-1).numpy()
+        obs, _, done = env.step(actions)
+        if done.all():
+            break
+        keep = torch.from_numpy(~done[running.numpy()])
+        if not keep.all():
+            running, x = running[keep], x[keep]
+    return env.length.tolist()

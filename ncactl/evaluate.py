@@ -7,8 +7,11 @@ persists through the episode, up to ``max_steps`` steps. Many episodes and many 
 
 Every random draw of an episode (its fresh lattice, its fire masks, the noise and damage of a
 condition) comes from the episode's own stream, seeded by its env seed
-(:class:`ncactl.seeding.EpisodeStreams`, CODE_VERSION 0.3.0): an episode scores the same alone
-or in a batch of any size, so every stored (env_seed, score) row can be replayed from its seed.
+(:class:`ncactl.seeding.EpisodeStreams`, CODE_VERSION 0.3.0), and its lattices are computed in the
+NCA's ``"cells"`` layout, whose numbers for a lattice do not depend on the lattices beside it: an
+episode scores the same alone, in a batch of any size or in any population, bit for bit, so every
+stored (env_seed, score) row can be replayed from its seed. Episodes run in inference mode, all of
+a validation (or a population) in one batch, and a finished episode leaves the batch.
 
 Robustness conditions (Variengien et al., "Towards self-organized control", robustness study):
 
@@ -76,7 +79,7 @@ def damage_mask(batch: int, height: int, width: int, generator: RandomSource) ->
     return (distance <= radius[:, None, None] ** 2).view(batch, 1, 1, height, width)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_steps: int,
                  condition: Condition = Condition(), record_frames: bool = False) -> Episodes:
     """Greedy episodes for P parameter sets at once.
@@ -111,7 +114,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         scaled = scaled.view(-1, 1, scaled.shape[-1]) if shared else scaled.unsqueeze(0)
         if condition.deleted_input is not None:
             scaled[..., condition.deleted_input] = 0.0
-        x, q = run_env_step(flat, x, scaled, nca, streams, update_noise=noise)
+        x, q = run_env_step(flat, x, scaled, nca, streams, update_noise=noise, layout="cells")
         x = apply_condition(x, condition, t, streams)
         if frames is not None and running[0] == 0:
             frames.append(x[0, 0].clone())

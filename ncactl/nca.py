@@ -15,11 +15,13 @@ for each of the P parameter sets.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ncactl import cells
 from ncactl.layout import io_layout
 from ncactl.seeding import RandomSource, uniform, uniform_steps
 from ncactl.specs import NCASpec
@@ -205,14 +207,19 @@ def stack_params(members: list[Params]) -> Params:
 
 # ----------------------------------------------------------------------------- forward
 #
-# Lattices of 32 and more are stored cells-last, memory [B, H, W, P, C] under the logical
-# [B, P, C, H, W]: the [B, P*C, H, W] views the 3x3 convolutions see are then channels_last,
-# which oneDNN runs 1.2-1.5x faster (benchmarks/nca_step.py), and a per-cell layer is a plain
-# matmul on the [B*H*W, P, I] rows of that memory. Below 32 lattices per-op overhead dominates and
-# the layout costs more than it gains, so small batches stay contiguous.
+# Two layouts of the same logical lattices [B, P, C, H, W] (``run_steps``'s ``layout``):
+#
+# - "auto", the 0.2.0 numbers, used by training and pre-training: from 32 lattices the memory is
+#   cells-last, [B, H, W, P, C], so the [B, P*C, H, W] views the 3x3 convs see are channels_last
+#   (oneDNN runs them 1.2-1.5x faster, benchmarks/nca_step.py) and the per-cell layers are
+#   matmuls on the cells' rows (ncactl.cells); below 32 lattices the memory stays contiguous.
+# - "cells": cells-last at any batch, every layer a channels_last conv or its matmul form, whose
+#   numbers for a lattice do not depend on the batch or population around it. Evaluation uses it
+#   (an episode scores the same alone or in any batch, bit for bit), and small batches run the
+#   perception as an im2col matmul, 2x faster than oneDNN there.
 
 CELLS_LAST_FROM = 32
-"""Batches of at least this many lattices are laid out cells-last."""
+"""With ``layout="auto"``, batches of at least this many lattices are laid out cells-last."""
 
 
 def cells_last(x: Tensor) -> Tensor:
@@ -220,43 +227,8 @@ def cells_last(x: Tensor) -> Tensor:
     return x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
 
 
-class _CellLinear(torch.autograd.Function):
-    """A per-cell linear layer on the rows [M, I] of channels_last cells: a matmul forward whose
-    backward is the 1x1 convolution's own (``aten.convolution_backward``).
-
-    The matmul's forward is the 1x1 conv's bit for bit and 2-4x faster; its weight gradient
-    would sum the M cells in another order than oneDNN's conv backward, so the backward is the
-    conv's, which keeps every gradient (and the committed pre-training cache) what it was.
-    """
-
-    @staticmethod
-    def forward(ctx, rows: Tensor, weight: Tensor, bias: Tensor, shape: tuple[int, int, int]) -> Tensor:
-        ctx.save_for_backward(rows, weight)
-        ctx.shape = shape
-        return torch.addmm(bias, rows, weight.t())
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        rows, weight = ctx.saved_tensors
-        b, h, w = ctx.shape
-        o, i = weight.shape
-
-        def conv_view(t: Tensor, channels: int) -> Tensor:  # [M, K] rows -> [B, K, H, W] channels_last
-            return t.reshape(b, h, w, channels).permute(0, 3, 1, 2)
-
-        grad_rows, grad_weight, grad_bias = torch.ops.aten.convolution_backward(
-            conv_view(grad.contiguous(), o), conv_view(rows, i), weight.view(o, i, 1, 1), [o], [1, 1], [0, 0],
-            [1, 1], False, [0, 0], 1, list(ctx.needs_input_grad[:3]))
-        if grad_rows is not None:
-            grad_rows = grad_rows.permute(0, 2, 3, 1).reshape(-1, i)
-        return grad_rows, None if grad_weight is None else grad_weight.view(o, i), grad_bias, None
-
-
-def _cell_linear(rows: Tensor, weight: Tensor, bias: Tensor, shape: tuple[int, int, int]) -> Tensor:
-    """rows [M, I] (M = B*H*W cells of ``shape`` (B, H, W)) -> [M, O] with weight [O, I], bias [O]."""
-    if torch.is_grad_enabled() and (rows.requires_grad or weight.requires_grad or bias.requires_grad):
-        return _CellLinear.apply(rows, weight, bias, shape)
-    return torch.addmm(bias, rows, weight.t())
+def _is_cells_last(x: Tensor) -> bool:
+    return x.permute(0, 3, 4, 1, 2).is_contiguous()
 
 
 def _pointwise(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
@@ -277,40 +249,8 @@ def _pointwise(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     return out.view(p, o, b, h * w).permute(2, 0, 1, 3).reshape(b, p * o, h, w)
 
 
-def _cell_layers(params: Params, perceived: Tensor) -> Tensor:
-    """The hidden and update layers on the rows of channels_last perceptions.
-
-    Each member's rows are a strided view of the perception memory [B, H, W, P, F], so no
-    member is copied out; the members' updates are stacked at the end.
-
-    Args:
-        perceived: [B, P*F, H, W], channels_last.
-    Returns:
-        dx: [B, P, C_w, H, W], memory [B, H, W, P, C_w] (cells-last, as the lattices).
-    """
-    hidden_w, hidden_b, update_w, update_b = (params[k] for k in ("hidden_w", "hidden_b", "update_w", "update_b"))
-    p, f = hidden_w.shape[0], hidden_w.shape[2]
-    b, _, h, w = perceived.shape
-    rows = perceived.permute(0, 2, 3, 1).reshape(b * h * w, p, f)  # a view
-    deltas = []
-    for k in range(p):
-        hidden = _cell_linear(rows[:, k], hidden_w[k], hidden_b[k], (b, h, w)).relu_()
-        deltas.append(_cell_linear(hidden, update_w[k], update_b[k], (b, h, w)))
-    delta = deltas[0].unsqueeze(1) if p == 1 else torch.stack(deltas, dim=1)  # [B*H*W, P, C_w]
-    return delta.view(b, h, w, p, -1).permute(0, 3, 4, 1, 2)
-
-
-def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
-    """f(perceive(x)) for every lattice and population member.
-
-    On cells-last lattices the per-cell layers are matmuls on the cells' rows (:func:`_cell_layers`;
-    under autograd only for P = 1); elsewhere 1x1 convs (P = 1) or batched matmuls.
-
-    Args:
-        x: [B, P, C, H, W].
-    Returns:
-        dx: [B, P, C_w, H, W] with C_w = C - 1 (post-process on) or C (its update layer's rows).
-    """
+def _perceive(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
+    """The perception of every cell as a conv: x [B, P, C, H, W] -> [B, P*F, H, W] (learned: ReLU'd)."""
     b, p, c, h, w = x.shape
     flat = x.reshape(b, p * c, h, w)
     if spec.boundary == "circular":
@@ -319,28 +259,91 @@ def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
         padding = 1
     if spec.perception == "learned":
         kernel = params["perceive_w"]
-        perceived = F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3),
-                             params["perceive_b"].reshape(-1), padding=padding, groups=p).relu_()
+        return F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3), params["perceive_b"].reshape(-1),
+                        padding=padding, groups=p).relu_()
+    bank = _sobel_bank(c).to(x.dtype).repeat(p, 1, 1, 1)
+    return F.conv2d(flat, bank, padding=padding, groups=p * c)
+
+
+def _rows(y: Tensor) -> Tensor:
+    """The cells' rows of a channels_last [B, K, H, W]: a [B*H*W, K] view."""
+    b, k, h, w = y.shape
+    return y.permute(0, 2, 3, 1).reshape(b * h * w, k)
+
+
+def inference_delta(params: Params, spec: NCASpec, shape: tuple[int, ...]) -> Callable[[Tensor], Tensor]:
+    """f for cells-last lattices of ``shape`` (B, P, C, H, W) outside autograd, weights laid out once.
+
+    Below ``CELLS_LAST_FROM`` lattices the learned perception (zero padding) is the im2col matmul,
+    otherwise the channels_last conv; the per-cell layers are matmuls on the rows
+    (:mod:`ncactl.cells`). The same numbers as :func:`update_delta` on the same lattices.
+
+    Returns:
+        ``delta(x [B, P, C, H, W]) -> dx [B, P, C_w, H, W]``, memory [B, H, W, P, C_w].
+    """
+    b, p, _, h, w = shape
+    hidden = cells.PerMember(params["hidden_w"], params["hidden_b"])
+    update = cells.PerMember(params["update_w"], params["update_b"])
+    if spec.perception == "learned" and spec.boundary != "circular" and b < CELLS_LAST_FROM:
+        im2col = cells.Im2colPerception(params["perceive_w"], params["perceive_b"])
+
+        def perceive(x: Tensor) -> Tensor:
+            return im2col(x.permute(0, 3, 4, 1, 2))
     else:
-        bank = _sobel_bank(c).to(x.dtype).repeat(p, 1, 1, 1)
-        perceived = F.conv2d(flat, bank, padding=padding, groups=p * c)
-    rows_ok = p == 1 or not torch.is_grad_enabled()
-    if rows_ok and h * w > 1 and perceived.shape[1] > 1 and perceived.is_contiguous(memory_format=torch.channels_last):
-        return _cell_layers(params, perceived)
+        def perceive(x: Tensor) -> Tensor:
+            return _rows(_perceive(params, x, spec)).view(b * h * w, p, -1)
+
+    def delta(x: Tensor) -> Tensor:
+        rows = update(hidden(perceive(x), relu=True), relu=False)  # [B*H*W, P, C_w]
+        return rows.view(b, h, w, p, -1).permute(0, 3, 4, 1, 2)
+
+    return delta
+
+
+def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
+    """f(perceive(x)) for every lattice and population member.
+
+    On cells-last lattices the per-cell layers are matmuls on the cells' rows (:mod:`ncactl.cells`;
+    under autograd for P = 1, with the 1x1 convs' gradients); elsewhere 1x1 convs (P = 1) or
+    batched matmuls.
+
+    Args:
+        x: [B, P, C, H, W].
+    Returns:
+        dx: [B, P, C_w, H, W] with C_w = C - 1 (post-process on) or C (its update layer's rows).
+    """
+    b, p, _, h, w = x.shape
+    cells_last_x = _is_cells_last(x)
+    if cells_last_x and not cells.needs_grad(x, *params.values()):
+        return inference_delta(params, spec, x.shape)(x)
+    perceived = _perceive(params, x, spec)
+    if cells_last_x and p == 1:  # the training step: autograd-capable matmuls with the convs' gradients
+        shape = (b, h, w)
+        hidden = cells.cell_linear(_rows(perceived), params["hidden_w"][0], params["hidden_b"][0], shape, relu=True)
+        delta = cells.cell_linear(hidden, params["update_w"][0], params["update_b"][0], shape, relu=False)
+        return delta.view(b, h, w, 1, -1).permute(0, 3, 4, 1, 2)
     hidden = _pointwise(perceived, params["hidden_w"], params["hidden_b"]).relu_()
     delta = _pointwise(hidden, params["update_w"], params["update_b"])
     return delta.reshape(b, p, -1, h, w)
 
 
-def post_process(params: Params, x: Tensor) -> Tensor:
+def post_process(params: Params, x: Tensor, rows: bool = False) -> Tensor:
     """Per-cell channel attention over channels 0..C-2, then a 1x1 conv to the output channel.
 
     Args:
         x: [B, P, C, H, W].
+        rows: cells-last ``x`` outside autograd: the layers as matmuls on the cells' rows (the
+            ``"cells"`` layout's numbers); otherwise 1x1 convs on a contiguous copy (0.2.0's).
     Returns:
         the new output channel, [B, P, 1, H, W].
     """
     b, p, c, h, w = x.shape
+    if rows:
+        info = x.permute(0, 3, 4, 1, 2).reshape(b * h * w, p, c)[..., :-1]  # a view: [B*H*W, P, C-1]
+        squeezed = cells.PerMember(params["squeeze_w"], params["squeeze_b"])(info, relu=True)
+        gate = torch.sigmoid(cells.PerMember(params["expand_w"], params["expand_b"])(squeezed, relu=False))
+        out = cells.PerMember(params["readout_w"], params["readout_b"])(info * gate, relu=False)
+        return out.view(b, h, w, p, 1).permute(0, 3, 4, 1, 2)
     info = x[:, :, :-1].reshape(b, p * (c - 1), h, w)
     squeezed = F.relu(_pointwise(info, params["squeeze_w"], params["squeeze_b"]))
     gate = torch.sigmoid(_pointwise(squeezed, params["expand_w"], params["expand_b"]))
@@ -348,7 +351,8 @@ def post_process(params: Params, x: Tensor) -> Tensor:
     return out.reshape(b, p, 1, h, w)
 
 
-def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor) -> Tensor:
+def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor,
+                  batch_independent: bool = False) -> Tensor:
     """What each input cell holds in channels 0..C-2.
 
     New architecture: the slot's pre-process MLP (1 -> e -> e -> C-1) of the cell's scalar.
@@ -356,16 +360,25 @@ def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor) 
 
     Args:
         values: [B, P, K] scalar per input cell; slots: long [K], the observation slot of each cell.
+        batch_independent: sum the layers' products by an explicit reduction instead of a matmul,
+            whose kernel (and summation order) changes with the number of rows: each lattice's
+            vectors then do not depend on the batch around it (the ``"cells"`` layout).
     Returns:
         [B, P, K, C-1].
     """
     if not spec.pre_process:
         marker = torch.ones(*values.shape, spec.channels - 2, dtype=values.dtype)
         return torch.cat([values.unsqueeze(-1), marker], dim=-1)
+
+    def layer(h: Tensor, weight: Tensor) -> Tensor:  # [B, P, K, e] x [P, K, e, f] -> [B, P, K, f]
+        if batch_independent:
+            return (h.unsqueeze(-1) * weight).sum(dim=-2)
+        return torch.einsum("bpke,pkef->bpkf", h, weight)
+
     w1, b1 = params["pre_w1"][:, slots], params["pre_b1"][:, slots]  # [P, K, 1, e], [P, K, e]
     h1 = F.relu(values.unsqueeze(-1) * w1[:, :, 0].unsqueeze(0) + b1.unsqueeze(0))
-    h2 = F.relu(torch.einsum("bpke,pkef->bpkf", h1, params["pre_w2"][:, slots]) + params["pre_b2"][:, slots])
-    return torch.einsum("bpke,pkef->bpkf", h2, params["pre_w3"][:, slots]) + params["pre_b3"][:, slots]
+    h2 = F.relu(layer(h1, params["pre_w2"][:, slots]) + params["pre_b2"][:, slots])
+    return layer(h2, params["pre_w3"][:, slots]) + params["pre_b3"][:, slots]
 
 
 def clamp_inputs(x: Tensor, vectors: Tensor, positions: Tensor) -> tuple[Tensor, Tensor]:
@@ -391,8 +404,7 @@ def clamp_inputs(x: Tensor, vectors: Tensor, positions: Tensor) -> tuple[Tensor,
 def _f_params(params: Params, spec: NCASpec) -> Params:
     """The parameters f runs with: with the post-process, a zero row appended to the update layer,
     so f writes all C channels, the output channel's update exactly zero (the same numbers as
-    concatenating a zero dx). Built once per step, so each step's gradient reaches the update
-    layer on its own, summed in the order 0.2.0 summed it."""
+    concatenating a zero dx)."""
     if not spec.post_process:
         return params
     weight, bias = params["update_w"], params["update_b"]
@@ -403,7 +415,7 @@ def _f_params(params: Params, spec: NCASpec) -> Params:
 
 def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slots: Tensor,
               spec: NCASpec, steps: int, generator: RandomSource,
-              record: list[Tensor] | None = None, update_noise: float = 0.0) -> Tensor:
+              record: list[Tensor] | None = None, update_noise: float = 0.0, layout: str = "auto") -> Tensor:
     """Run ``steps`` NCA steps with the input cells clamped to ``values``.
 
     With the post-process, the first ``steps - 1`` steps apply f to channels 0..C-2 and the last
@@ -423,18 +435,29 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         record: if given, the lattice after every step is appended ([B, P, C, H, W] each).
         update_noise: amplitude of U(-a, a) noise added to every update before the fire mask
             (Variengien's noisy update, a robustness condition).
+        layout: "auto" (0.2.0's numbers) or "cells" (batch-independent numbers; see above).
     Returns:
         the lattices after the steps, [B, P, C, H, W].
     """
     b, p, c, h, w = x.shape
-    if b >= CELLS_LAST_FROM:
+    if layout not in ("auto", "cells"):
+        raise ValueError(f"layout must be 'auto' or 'cells', got {layout!r}")
+    if layout == "cells" or b >= CELLS_LAST_FROM:
         x = cells_last(x)
-    keep, write = clamp_inputs(x, input_vectors(params, values, spec, slots), positions)
+    keep, write = clamp_inputs(x, input_vectors(params, values, spec, slots, layout == "cells"), positions)
 
     def clamp(lattice: Tensor) -> Tensor:
         return (lattice.reshape(b, p, c, h * w) * keep + write).reshape(b, p, c, h, w)
 
     f_steps = steps - 1 if spec.post_process else steps
+    grad = cells.needs_grad(x, values, *params.values())
+    if not grad and _is_cells_last(x):
+        f = inference_delta(_f_params(params, spec), spec, x.shape)
+    else:
+        # Under autograd the zero row is appended per step, so each step's gradient reaches the
+        # update layer on its own and the steps' gradients are summed in 0.2.0's order.
+        def f(lattice: Tensor) -> Tensor:
+            return update_delta(_f_params(params, spec), lattice, spec)
     if record is None and not update_noise:
         x = clamp(x)
         # keep [B, 1, C, H*W] is 0 on the clamped entries. With the post-process the output
@@ -446,11 +469,12 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         if not spec.post_process:
             masks[-1] = fire[-1]
         for mask in masks.view(f_steps, b, p, -1, h, w):
-            x = torch.addcmul(x, update_delta(_f_params(params, spec), x, spec), mask)
+            delta = f(x)
+            x = torch.addcmul(x, delta, mask) if grad else x.addcmul_(delta, mask)
     else:
         for _ in range(f_steps):
             x = clamp(x)
-            delta = update_delta(_f_params(params, spec), x, spec)
+            delta = f(x)
             if update_noise:
                 delta = delta + update_noise * (uniform(delta.shape, generator) * 2 - 1)
             fire = uniform((b, p, 1, h, w), generator) < spec.fire_rate
@@ -460,7 +484,7 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         if spec.post_process:
             x = clamp(x)
     if spec.post_process:
-        x = torch.cat([x[:, :, :-1], post_process(params, x)], dim=2)
+        x = torch.cat([x[:, :, :-1], post_process(params, x, rows=layout == "cells" and not grad)], dim=2)
         if record is not None:
             record.append(x)
     return x
@@ -471,12 +495,12 @@ def read_outputs(x: Tensor, outputs: Tensor) -> Tensor:
     return x[:, :, -1, outputs[:, 0], outputs[:, 1]]
 
 
-def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
-                 generator: torch.Generator, update_noise: float = 0.0) -> tuple[Tensor, Tensor]:
+def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA, generator: RandomSource,
+                 update_noise: float = 0.0, layout: str = "auto") -> tuple[Tensor, Tensor]:
     """One environment step of the controller: clamp the observation, run N steps, read Q.
 
     Args:
-        x: [B, P, C, H, W]; obs: [B, P, n_obs] scaled observations.
+        x: [B, P, C, H, W]; obs: [B, P, n_obs] scaled observations; layout: as in :func:`run_steps`.
     Returns:
         (lattices [B, P, C, H, W], Q-values / action scores [B, P, n_actions]).
     """
@@ -487,7 +511,7 @@ def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
     slots = torch.arange(nca.n_obs).repeat(repeat)
     positions = flat_index(nca.input_cells, nca.spec.width)
     x = run_steps(params, x, values, positions, slots, nca.spec, nca.spec.steps, generator,
-                  update_noise=update_noise)
+                  update_noise=update_noise, layout=layout)
     return x, q_values(read_outputs(x, nca.output_cells), nca.spec)
 
 

@@ -443,3 +443,74 @@ def test_channels_last_layout_for_big_batches_equals_the_small_batch_path(make_s
     torch.testing.assert_close(q_big, q_small, rtol=1e-5, atol=1e-5)
     for big, small in zip(grads_big, grads_small, strict=True):
         torch.testing.assert_close(big, small, rtol=1e-4, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- fast path, layouts
+
+def test_fire_masks_drawn_in_bulk_are_the_per_step_draws() -> None:
+    from ncactl.seeding import EpisodeStreams, uniform, uniform_steps
+
+    torch.testing.assert_close(uniform_steps(5, (3, 2, 1, 7), gen(4)),
+                               torch.stack([uniform((3, 2, 1, 7), g) for g in [gen(4)] for _ in range(5)]),
+                               rtol=0, atol=0)
+    one_by_one, bulk = EpisodeStreams([7, 8, 9]), EpisodeStreams([7, 8, 9])
+    expected = torch.stack([one_by_one.rand((3, 1, 1, 1500)) for _ in range(4)])  # crosses a block
+    torch.testing.assert_close(uniform_steps(4, (3, 1, 1, 1500), bulk), expected, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("batch, members", [(3, 1), (40, 1), (40, 2)])
+def test_the_fast_step_equals_the_literal_step_bit_for_bit(make_spec, arch, batch, members) -> None:
+    """Clamping once with a masked update, bulk fire masks and the matmul layers (run_steps
+    without ``record``) give exactly the numbers of clamping before every step with one mask
+    draw per step (the path ``record`` takes), gradients included."""
+    spec = make_spec({"nca": {**arch, "fire_rate": 0.5}}).nca
+    ncas = [build(spec, seed=k) for k in range(members)]
+    for k, nca in enumerate(ncas):
+        randomise_last_layers(nca, seed=20 + k)
+    leaves = [p for nca in ncas for p in nca.params.values()]
+    params = stack_params([dict(nca.params) for nca in ncas])
+    x = lattice(ncas[0], batch, seed=1, members=members)
+    values = torch.rand(batch, members, 4, generator=gen(2)) * 2 - 1
+    positions, slots = inputs_of(ncas[0])
+    fast = run_steps(params, x, values, positions, slots, spec, spec.steps, gen(3))
+    literal = run_steps(params, x, values, positions, slots, spec, spec.steps, gen(3), record=[])
+    assert torch.equal(fast, literal)
+    probe = torch.rand(fast.shape, generator=gen(4))
+    for a, b in zip(torch.autograd.grad((fast * probe).sum(), leaves),
+                    torch.autograd.grad((literal * probe).sum(), leaves), strict=True):
+        assert torch.equal(a, b)
+    with torch.no_grad():  # the inference kernels (matmul layers, im2col perception) too
+        assert torch.equal(run_steps(params, x, values, positions, slots, spec, spec.steps, gen(3)), literal)
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_cells_layout_gives_a_lattice_the_same_numbers_in_any_batch(make_spec, arch, members) -> None:
+    """layout="cells" (evaluation): a lattice's result does not depend on the lattices beside it,
+    bit for bit, in a batch of 1, 3 or 40 (im2col and conv perception) and in a population."""
+    from ncactl.seeding import EpisodeStreams
+
+    spec = make_spec({"nca": {**arch, "fire_rate": 0.5}}).nca
+    ncas = [build(spec, seed=k) for k in range(members)]
+    for k, nca in enumerate(ncas):
+        randomise_last_layers(nca, seed=30 + k)
+    params = stack_params([{n: p.detach() for n, p in nca.params.items()} for nca in ncas])
+    x = lattice(ncas[0], 40, seed=1, members=members)
+    values = torch.rand(40, members, 4, generator=gen(2)) * 2 - 1
+    positions, slots = inputs_of(ncas[0])
+    seeds = torch.arange(40 * members).view(40, members)
+
+    def run(rows, cols=slice(None)):
+        chosen = {k: v[cols] for k, v in params.items()}
+        streams = EpisodeStreams(seeds[rows][:, cols].reshape(-1).tolist())
+        with torch.inference_mode():
+            return run_steps(chosen, x[rows][:, cols], values[rows][:, cols], positions, slots, spec, spec.steps,
+                             streams, layout="cells")
+
+    everything = run(torch.arange(40))
+    for rows in (torch.tensor([0]), torch.tensor([5, 2, 39]), torch.arange(40)):
+        assert torch.equal(run(rows), everything[rows])
+    if members > 1:
+        assert torch.equal(run(torch.tensor([4]), slice(1, 2)), everything[4:5, 1:2])
+    with torch.inference_mode():  # the same step as the training layout, up to rounding
+        auto = run_steps(params, x, values, positions, slots, spec, spec.steps, EpisodeStreams(seeds.reshape(-1).tolist()))
+    torch.testing.assert_close(everything, auto, rtol=1e-4, atol=1e-5)
