@@ -1,6 +1,6 @@
 """Run every benchmark, print the tables, write results/bench/latest.json (``make bench``).
 
-    python -m benchmarks.run [--only nca,population,ddqn,jobs,memory] [--no-compile]
+    python -m benchmarks.run [--only nca,population,ddqn,validation,jobs,memory] [--no-compile]
                              [--no-profile] [--quick] [--out results/bench/latest.json]
 
 One torch thread (the project's rule: one thread per worker) except where a benchmark compares
@@ -21,12 +21,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
-from benchmarks import ddqn_step, jobs, memory, nca_step, population  # noqa: E402
+from benchmarks import ddqn_step, jobs, memory, nca_step, population, validation  # noqa: E402
 from benchmarks.harness import LoadMonitor, Result, machine_info, table, write_json  # noqa: E402
 from ncactl.specs import load_experiments  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-ALL = ("nca", "population", "ddqn", "jobs", "memory")
+ALL = ("nca", "population", "ddqn", "validation", "jobs", "memory")
 
 
 def log(text: str = "") -> None:
@@ -107,24 +107,33 @@ def main(argv: list[str] | None = None) -> int:
         details["nca_candidates"] = nca_step.candidate_rows(measured, peak)
 
     if "population" in chosen:
-        section("2. ES population evaluation: stacked population vs one by one")
-        rows, info = population.run(full.nca, reps=2 if args.quick else 3)
+        section("2. one ES generation: the population in one batch vs one by one")
+        if peak is None:
+            peak, _ = nca_step.matmul_peak()
+        es_run = experiments.resolve("table5", "es", "full")
+        rows, info = population.run(es_run.nca, es_run.es, episodes=es_run.es.episodes, reps=2 if args.quick else 3,
+                                    peak_gflops=peak)
         log(f"{info['members']} individuals x {info['episodes']} episodes, max_steps {info['max_steps']}, "
-            f"fire_rate 1.0: mean score {info['score_mean']:.1f}, longest {info['score_max']}")
-        log(f"lattice env-steps computed: stacked {info['batched_lattice_steps']} (every lattice until the last "
-            f"episode ends), one by one {info['one_by_one_lattice_steps']:.0f}, in running episodes "
-            f"{info['useful_lattice_steps']:.0f}")
-        per = info["seconds_per_lattice_env_step"]
-        log("CPU seconds per computed lattice env-step (24 NCA steps of one lattice): "
-            + ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in per.items()))
-        log(f"fitness check: episodes whose score differs from one-by-one {info['mismatched_episodes']} of "
-            f"{info['members'] * info['episodes']}, largest score difference {info['max_abs_score_diff']}; "
-            f"first env step Q: max |diff| {info['first_step_q_max_abs_diff']:.1e} "
-            f"({info['first_step_q_max_rel_diff']:.1e} of max |Q|)")
+            f"fire rate {info['fire_rate']}: mean score {info['score_mean']:.1f}, longest {info['score_max']}; "
+            f"{info['lattice_env_steps']:.0f} lattice env-steps")
+        per = info["ms_per_lattice_env_step"]
+        log("CPU ms per lattice env-step (N NCA steps of one lattice): " + ", ".join(f"{k} {v:.2f}" for k, v in per.items()))
+        log(f"fitness of every individual batched == one by one, bit for bit: {info['fitness_equal']}")
         log(f"during the runs: {load_line(info['other_cores_busy'])}")
-        log(table(rows, "ES population"))
+        log(table(rows, "ES generation"))
         results += rows
         details["population"] = info
+
+    if "validation" in chosen:
+        section("7. a validation: its episodes in one batch vs one by one, and vs 0.2.0")
+        rows, info = validation.run(full.nca, reps=2 if args.quick else 3)
+        log(f"{info['episodes']} episodes x {info['max_steps']} steps; ms per env step: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in info["ms_per_env_step"].items()))
+        log(f"episode 0 batched == alone, bit for bit: {info['episode_0_bit_identical_alone']}")
+        log(f"during the runs: {load_line(info['other_cores_busy'])}")
+        log(table(rows, "validation"))
+        results += rows
+        details["validation"] = info
 
     if "ddqn" in chosen:
         section("3. DDQN learning step at the defaults: ncactl vs the frozen 0.2.0 step")

@@ -140,16 +140,18 @@ class Im2colPerception:
         p, f, c = weight.shape[:3]
         self.kernel = weight.permute(0, 3, 4, 2, 1).reshape(p, 9 * c, f)  # rows ordered (kh, kw, c)
         self.bias = bias.unsqueeze(1)
-        self._padded: Tensor | None = None  # [B, H+2, W+2, P, C], its border zero for good
+        self._padded: Tensor | None = None  # [P, B, H+2, W+2, C], its border zero for good
 
     def __call__(self, cells: Tensor) -> Tensor:
         b, h, w, p, c = cells.shape
-        if self._padded is None or self._padded.shape != (b, h + 2, w + 2, p, c):
-            self._padded = cells.new_zeros(b, h + 2, w + 2, p, c)
+        if self._padded is None or self._padded.shape != (p, b, h + 2, w + 2, c):
+            self._padded = cells.new_zeros(p, b, h + 2, w + 2, c)
         padded = self._padded
-        padded[:, 1:-1, 1:-1].copy_(cells)
-        sb, sh, sw, sp, _ = padded.stride()
-        windows = padded.as_strided((p, b, h, w, 3, 3, c), (sp, sb, sh, sw, sh, sw, 1))
+        # member-major, so that a window row (3 cells x C channels) is contiguous: the im2col copy
+        # below then moves runs of 3C numbers instead of C (2-3x faster for a population)
+        padded[:, :, 1:-1, 1:-1].copy_(cells.permute(3, 0, 1, 2, 4))
+        sp, sb, sh, sw, _ = padded.stride()
+        windows = padded.as_strided((p, b, h, w, 3, 3 * c), (sp, sb, sh, sw, sh, 1))
         columns = windows.reshape(p, b * h * w, 9 * c)  # the one copy: [P, B*H*W, 9C]
         out = torch.bmm(columns, self.kernel) if p > 1 else torch.mm(columns[0], self.kernel[0]).unsqueeze(0)
         return torch.ops.aten._add_relu_(out, self.bias).transpose(0, 1)
