@@ -24,6 +24,13 @@ def needs_grad(*tensors: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
+def add_relu_(out: Tensor, bias: Tensor) -> Tensor:
+    """``out = relu(out + bias)`` in place, in one pass on the CPU (``aten._add_relu_``, which CUDA lacks)."""
+    if out.device.type == "cpu":
+        return torch.ops.aten._add_relu_(out, bias)
+    return out.add_(bias).relu_()
+
+
 def linear(rows: Tensor, weight: Tensor, bias: Tensor, relu: bool) -> Tensor:
     """rows [M, I] @ weight.T [I, O] + bias [O], then ReLU if ``relu``: [M, O].
 
@@ -32,7 +39,7 @@ def linear(rows: Tensor, weight: Tensor, bias: Tensor, relu: bool) -> Tensor:
     same numbers (the matmul's sum plus the bias, rounded once).
     """
     if relu:
-        return torch.ops.aten._add_relu_(torch.mm(rows, weight.t()), bias)
+        return add_relu_(torch.mm(rows, weight.t()), bias)
     return torch.addmm(bias, rows, weight.t())
 
 
@@ -117,11 +124,11 @@ class PerMember:
             return torch.stack([PerMember(w.t().unsqueeze(0), b.unsqueeze(0))(rows[:, k:k + 1], relu)[:, 0]
                                 for k, (w, b) in enumerate(zip(self.weight, self.bias[:, 0], strict=True))], dim=1)
         if self.members <= 2:
-            outs = [torch.ops.aten._add_relu_(torch.mm(rows[:, k], w), b) if relu else torch.addmm(b, rows[:, k], w)
+            outs = [add_relu_(torch.mm(rows[:, k], w), b) if relu else torch.addmm(b, rows[:, k], w)
                     for k, (w, b) in enumerate(zip(self.weight, self.bias, strict=True))]
             return outs[0].unsqueeze(1) if self.members == 1 else torch.stack(outs, dim=1)
         out = torch.bmm(rows.transpose(0, 1), self.weight)  # [P, M, O]
-        out = torch.ops.aten._add_relu_(out, self.bias) if relu else out.add_(self.bias)
+        out = add_relu_(out, self.bias) if relu else out.add_(self.bias)
         return out.transpose(0, 1)
 
 
@@ -154,4 +161,4 @@ class Im2colPerception:
         windows = padded.as_strided((p, b, h, w, 3, 3 * c), (sp, sb, sh, sw, sh, 1))
         columns = windows.reshape(p, b * h * w, 9 * c)  # the one copy: [P, B*H*W, 9C]
         out = torch.bmm(columns, self.kernel) if p > 1 else torch.mm(columns[0], self.kernel[0]).unsqueeze(0)
-        return torch.ops.aten._add_relu_(out, self.bias).transpose(0, 1)
+        return add_relu_(out, self.bias).transpose(0, 1)

@@ -39,6 +39,11 @@ class Backend(StrEnum):
     ray = "ray"
 
 
+class Device(StrEnum):
+    cpu = "cpu"
+    cuda = "cuda"
+
+
 class Weights(StrEnum):
     final = "final"
     best = "best"
@@ -59,6 +64,7 @@ VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run onl
 WeightsOpt = Annotated[Weights, typer.Option("--weights", help="final (end of training) or best (best validation point)")]
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
 SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
+DeviceOpt = Annotated[Device, typer.Option("--device", help="where training runs: cpu, or cuda where a GPU is present (not part of a run's identity)")]
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -69,7 +75,7 @@ def fail(message: str, code: int = 2) -> None:
 def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, scale: str, seeds: int | None,
               seed: int | None, workers: int, backend: str, ray_address: str | None, force: bool, quiet: bool,
               mlflow_uri: str | None, no_mlflow: bool, skip_failed: bool = False, stage: str | None = None,
-              variants: list[str] | None = None) -> None:
+              variants: list[str] | None = None, device: str = "cpu") -> None:
     """Expand, run and summarise jobs; exit 1 when any failed, 130 when a signal stopped them."""
     from ncactl import protocol
     from ncactl.interrupts import EXIT_STATUS, Interrupted
@@ -77,12 +83,19 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 
     if seeds is not None and seed is not None:
         fail("give --seeds or --seed, not both")
+    device = Device(device).value
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            fail("--device cuda: no CUDA GPU is available on this machine (torch.cuda.is_available() is False)")
     backend = Backend(backend).value
     try:
         specs = load_experiments(experiments)
         jobs = protocol.expand(specs, experiment_names, scale=scale, seeds=seeds, seed=seed, variants=variants)
         if stage == "pretrain":
             jobs = [dataclasses.replace(job, cache_only=job.spec.stage == "train") for job in jobs]
+        jobs = [dataclasses.replace(job, device=device) for job in jobs]
         store = Store(results, scale)
         store.ensure_writable()
     except (SpecError, StoreError) as error:
@@ -138,7 +151,8 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
              experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
              workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
              force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
+             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False,
+             device: DeviceOpt = Device.cpu) -> None:
     """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, METHOD.md section 3).
 
     Weights are cached by a content hash, so `ncactl train` reuses them. For a train experiment
@@ -148,7 +162,8 @@ def pretrain(experiment: Annotated[str, typer.Argument(help="experiment name in 
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, stage="pretrain", variants=variant)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, stage="pretrain", variants=variant,
+              device=device)
 
 
 @app.command()
@@ -157,7 +172,8 @@ def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. 
           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
           workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
           force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False) -> None:
+          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False,
+          device: DeviceOpt = Device.cpu) -> None:
     """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
 
     Finished jobs are skipped (same run id); `--force` reruns them; jobs stored as failed run
@@ -169,7 +185,7 @@ def train(experiment: Annotated[str, typer.Argument(help="experiment name, e.g. 
     """
     _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, variants=variant)
+              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, variants=variant, device=device)
 
 
 @app.command()
@@ -179,7 +195,7 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
            force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-           no_mlflow: NoMirrorOpt = False, skip_failed: SkipFailedOpt = False) -> None:
+           no_mlflow: NoMirrorOpt = False, skip_failed: SkipFailedOpt = False, device: DeviceOpt = Device.cpu) -> None:
     """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
 
     `--no-pre-process --no-post-process` is the old architecture. Example:
@@ -190,7 +206,7 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
     _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=None,
               workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
               mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed,
-              variants=[variant] if variant else None)
+              variants=[variant] if variant else None, device=device)
 
 
 @app.command()

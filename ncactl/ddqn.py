@@ -144,10 +144,10 @@ def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[
     """
     if stored is None:
         return pool.sample(d.batch * d.lattices, d.fresh_lattices)
-    stored = torch.from_numpy(stored).unsqueeze(1)  # [B, 1, C, H, W]
+    stored = torch.from_numpy(stored).to(pool.device).unsqueeze(1)  # [B, 1, C, H, W]
     pooled_rows = d.batch * (d.lattices - 1)
     if pooled_rows == 0:
-        return torch.zeros(0, dtype=torch.long), stored.flatten(0, 1)
+        return torch.zeros(0, dtype=torch.long, device=pool.device), stored.flatten(0, 1)
     index, pooled = pool.sample(pooled_rows, min(d.fresh_lattices, pooled_rows))
     pooled = pooled.view(d.batch, d.lattices - 1, *pooled.shape[1:])
     return index, torch.cat([stored, pooled], dim=1).flatten(0, 1)
@@ -159,11 +159,12 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
     """One learning step (module doc, step 2) on a transition batch; returns (TD loss, mean Q taken).
 
     Args:
-        batch: (obs [B, D], action long [B], reward [B], next_obs [B, D], done [B]);
+        batch: (obs [B, D], action long [B], reward [B], next_obs [B, D], done [B]), on any device
+            (moved to the pool's, where the networks are);
         stored: the persistent regime's lattices [B, C, H, W] that preceded each observation, else None.
     """
     d, n = spec.ddqn, spec.ddqn.lattices
-    obs, action, reward, next_obs, done = batch
+    obs, action, reward, next_obs, done = (t.to(pool.device) for t in batch)
     index, x = learning_lattices(pool, stored, d)
     x = x.unsqueeze(1)
     after_s, q = run_env_step(policy.stacked(), x, obs.repeat_interleave(n, 0).unsqueeze(1), policy, fire)
@@ -187,18 +188,23 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
 
 def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                log: records.Log = records.no_log,
-               progress: records.Progress = records.no_progress) -> ControlResult:
-    """Train a pre-trained NCA (or the mlp control) with Double DQN; return its weights and validation curve."""
+               progress: records.Progress = records.no_progress, device: str = "cpu") -> ControlResult:
+    """Train a pre-trained NCA (or the mlp control) with Double DQN; return its weights and validation curve.
+
+    The networks, lattices and learning batches live on ``device``; every random draw is made on
+    the CPU, and the returned weights are on the CPU.
+    """
     d, info, started = spec.ddqn, env_info(spec.env.id), time.time()
     policy = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
     policy.params.load_state_dict(initial_state)
+    policy.to(device)
     target = copy.deepcopy(policy)
     optimiser = torch.optim.AdamW(policy.parameters(), lr=d.lr, weight_decay=d.weight_decay)
     persistent = d.lattice_regime == "persistent"
     lattice_gen = torch_generator(seed, "lattice")
-    lattices = LatticePool(d.lattice_pool, spec.nca, lattice_gen)
+    lattices = LatticePool(d.lattice_pool, spec.nca, lattice_gen, device)
     # persistent regime: one lattice per environment-pool slot, living as long as its episode
-    slot_lattices = LatticePool(d.env_pool, spec.nca, lattice_gen) if persistent else None
+    slot_lattices = LatticePool(d.env_pool, spec.nca, lattice_gen, device) if persistent else None
     envs = EnvPool(spec.env.id, d.env_pool, spec.env.max_steps, numpy_rng(seed, "env"))
     memory = ReplayMemory(info.obs_dim, d.early_memory, d.memory, d.early_fraction,
                           policy.spec_shape() if persistent else None)
@@ -225,7 +231,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
             if d.reward == "failure":
                 reward = -1.0 if terminated else 0.0
             memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
-                       before[0, 0].numpy() if persistent else None)
+                       before[0, 0].cpu().numpy() if persistent else None)
             if terminated or truncated:
                 ended = True
                 break
@@ -260,13 +266,13 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
             values[records.VALIDATION_SCORE] = score
             if score > best:
                 best = score
-                result.best_state = {k: v.detach().clone() for k, v in policy.params.items()}
+                result.best_state = {k: v.detach().cpu().clone() for k, v in policy.params.items()}
         log(step, values)
         progress(step, d.steps)
     result.nonfinite_replaced = lattices.nonfinite_replaced + (slot_lattices.nonfinite_replaced if persistent else 0)
     values = {records.TRAIN_NONFINITE: float(result.nonfinite_replaced)}
     log(d.steps, values)
-    result.state = {k: v.detach().clone() for k, v in policy.params.items()}
+    result.state = {k: v.detach().cpu().clone() for k, v in policy.params.items()}
     result.wall_s = time.time() - started
     envs.close()
     return result

@@ -265,7 +265,7 @@ def evolve(population: Population, fitness_fn: FitnessFn, spec: ESSpec,
 
 def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
              log: records.Log = records.no_log,
-             progress: records.Progress = records.no_progress) -> ESResult:
+             progress: records.Progress = records.no_progress, device: str = "cpu") -> ESResult:
     """Evolve a population of copies of a pre-trained NCA; return the best individual.
 
     Fitness is the mean validation score over ``spec.es.episodes`` episodes from fresh resets
@@ -275,7 +275,8 @@ def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     individual meets the same start states and the same random draws: differences in fitness
     come from the weights alone (common random numbers), and an episode's draws do not depend on
     the population it is evaluated in. Each generation logs ES_BEST, ES_MEAN, ES_SIGMA, ES_P
-    and VALIDATION_SCORE (= the best fitness) at step = generation index.
+    and VALIDATION_SCORE (= the best fitness) at step = generation index. The population (and
+    every ES operator) stays on the CPU; its fitness episodes run on ``device``.
     """
     es, info, started = spec.es, env_info(spec.env.id), time.time()
     nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
@@ -287,8 +288,8 @@ def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     def fitness_fn(params: Params) -> np.ndarray:
         size = next(iter(params.values())).shape[0]
         seeds = episode_seeds(eval_rng, es.episodes, evaluation=True)
-        episodes = run_episodes(params, nca, spec.env.id, np.repeat(seeds[:, None], size, axis=1),
-                                spec.env.max_steps)
+        episodes = run_episodes({k: v.to(device) for k, v in params.items()}, nca.to(device), spec.env.id,
+                                np.repeat(seeds[:, None], size, axis=1), spec.env.max_steps)
         last.update(seeds=seeds, episodes=episodes)
         return episodes.score.mean(axis=0)
 

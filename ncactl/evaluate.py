@@ -85,7 +85,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
     """Greedy episodes for P parameter sets at once.
 
     Args:
-        params: population parameters, tensors [P, ...].
+        params: population parameters, tensors [P, ...], on the device the episodes run on.
         seeds: int [E, P] env seeds (episode e of member p): each seeds its reset and its own
             random stream (lattice, fire masks, condition; module doc).
         record_frames: keep the lattice after every env step (episode 0, member 0).
@@ -100,9 +100,11 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
     # several: every (episode, member) pair is a population member of batch 1 [1, n] with its
     # member's parameters, so pairs can leave independently.
     shared = members == 1
-    flat = params if shared else {k: v[torch.arange(members).repeat(episodes)] for k, v in params.items()}
+    device = next(iter(params.values())).device  # the episodes run where the parameters are
+    pairs = torch.arange(members, device=device).repeat(episodes)
+    flat = params if shared else {k: v[pairs] for k, v in params.items()}
     streams = EpisodeStreams(seeds.reshape(-1))  # row i: flat pair i (episode-major), as x
-    x = random_lattices(n, nca.spec, streams).view(n, 1, *nca.spec_shape())
+    x = random_lattices(n, nca.spec, streams).view(n, 1, *nca.spec_shape()).to(device)
     if not shared:
         x = x.transpose(0, 1)
     running = np.arange(n)  # flat indices (episode-major) of the pairs still stepping
@@ -118,7 +120,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         x = apply_condition(x, condition, t, streams)
         if frames is not None and running[0] == 0:
             frames.append(x[0, 0].clone())
-        actions[running] = q.argmax(dim=-1).reshape(-1).numpy()
+        actions[running] = q.argmax(dim=-1).reshape(-1).cpu().numpy()
         obs, _, done = env.step(actions)
         if done.all():
             break
@@ -127,6 +129,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
             running = running[keep]
             index = torch.from_numpy(np.flatnonzero(keep))
             streams.keep(index)
+            index = index.to(device)
             if shared:
                 x = x[index]
             else:
@@ -142,8 +145,8 @@ def apply_condition(x: Tensor, condition: Condition, t: int, generator: RandomSo
     """Perturb lattices [E, P, C, H, W] after environment step ``t`` as the condition says."""
     if condition.name == "damage" and (t + 1) % DAMAGE_PERIOD == 0:
         e, p, c, h, w = x.shape
-        disc = damage_mask(e * p, h, w, generator).view(e, p, 1, h, w)
-        noise = uniform(x.shape, generator) * 2 - 1
+        disc = damage_mask(e * p, h, w, generator).view(e, p, 1, h, w).to(x.device)
+        noise = uniform(x.shape, generator).to(x.device) * 2 - 1
         return torch.where(disc, noise, x)
     return x
 

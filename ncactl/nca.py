@@ -261,7 +261,7 @@ def _perceive(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
         kernel = params["perceive_w"]
         return F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3), params["perceive_b"].reshape(-1),
                         padding=padding, groups=p).relu_()
-    bank = _sobel_bank(c).to(x.dtype).repeat(p, 1, 1, 1)
+    bank = _sobel_bank(c).to(x).repeat(p, 1, 1, 1)
     return F.conv2d(flat, bank, padding=padding, groups=p * c)
 
 
@@ -367,7 +367,7 @@ def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor,
         [B, P, K, C-1].
     """
     if not spec.pre_process:
-        marker = torch.ones(*values.shape, spec.channels - 2, dtype=values.dtype)
+        marker = values.new_ones(*values.shape, spec.channels - 2)
         return torch.cat([values.unsqueeze(-1), marker], dim=-1)
 
     def layer(h: Tensor, weight: Tensor) -> Tensor:  # [B, P, K, e] x [P, K, e, f] -> [B, P, K, f]
@@ -390,14 +390,15 @@ def clamp_inputs(x: Tensor, vectors: Tensor, positions: Tensor) -> tuple[Tensor,
         keep: [B, 1, C, H*W] (0 on channels 0..C-2 of input cells); write: [B, P, C, H*W].
     """
     b, p, c, h, w = x.shape
+    positions = positions.to(x.device)
     if positions.dim() == 1:
         positions = positions.expand(b, -1)
-    keep_info = torch.ones(b, 1, c - 1, h * w, dtype=x.dtype)
+    keep_info = x.new_ones(b, 1, c - 1, h * w)
     keep_info = keep_info.scatter(3, positions[:, None, None, :].expand(b, 1, c - 1, -1), 0.0)
-    keep = torch.cat([keep_info, torch.ones(b, 1, 1, h * w, dtype=x.dtype)], dim=2)
+    keep = torch.cat([keep_info, x.new_ones(b, 1, 1, h * w)], dim=2)
     index = positions[:, None, None, :].expand(b, p, c - 1, -1)
-    write_info = torch.zeros(b, p, c - 1, h * w, dtype=x.dtype).scatter(3, index, vectors.transpose(2, 3))
-    write = torch.cat([write_info, torch.zeros(b, p, 1, h * w, dtype=x.dtype)], dim=2)
+    write_info = x.new_zeros(b, p, c - 1, h * w).scatter(3, index, vectors.transpose(2, 3))
+    write = torch.cat([write_info, x.new_zeros(b, p, 1, h * w)], dim=2)
     return keep, write
 
 
@@ -464,7 +465,8 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         # channel's update is zero, so the mask can be per cell; without it the last step's
         # update reaches the input cells too, as the unclamped result of 0.2.0's last step did.
         held = keep[:, :, :1] if spec.post_process else keep
-        fire = uniform_steps(f_steps, (b, p, 1, h * w), generator) < spec.fire_rate  # [T, B, P, 1, H*W]
+        # drawn on the CPU (the generator's device) and moved: the same streams on every device
+        fire = uniform_steps(f_steps, (b, p, 1, h * w), generator).to(x.device) < spec.fire_rate  # [T, B, P, 1, H*W]
         masks = fire * held
         if not spec.post_process:
             masks[-1] = fire[-1]
@@ -476,8 +478,8 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
             x = clamp(x)
             delta = f(x)
             if update_noise:
-                delta = delta + update_noise * (uniform(delta.shape, generator) * 2 - 1)
-            fire = uniform((b, p, 1, h, w), generator) < spec.fire_rate
+                delta = delta + update_noise * (uniform(delta.shape, generator).to(x.device) * 2 - 1)
+            fire = uniform((b, p, 1, h, w), generator).to(x.device) < spec.fire_rate
             x = torch.addcmul(x, delta, fire.to(x.dtype))
             if record is not None:
                 record.append(x)
@@ -504,6 +506,7 @@ def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA, generator: Ra
     Returns:
         (lattices [B, P, C, H, W], Q-values / action scores [B, P, n_actions]).
     """
+    obs = obs.to(x.device)
     if nca.spec.network == "mlp":
         return x, mlp_q_values(params, obs)
     repeat = nca.spec.input_repeat
@@ -559,13 +562,15 @@ class LatticePool:
 
     ``sample`` draws a batch and swaps ``fresh`` of it for fresh random lattices; ``put_back``
     writes the evolved lattices back, replacing every non-finite one by a fresh lattice and
-    counting it in ``nonfinite_replaced``.
+    counting it in ``nonfinite_replaced``. The lattices live on ``device``; every random draw is
+    made on the CPU (the generator's), so a pool holds the same lattices on every device.
     """
 
-    def __init__(self, size: int, spec: NCASpec, generator: torch.Generator):
+    def __init__(self, size: int, spec: NCASpec, generator: torch.Generator, device: str | torch.device = "cpu"):
         self.spec = spec
         self.generator = generator
-        self.lattices = random_lattices(size, spec, generator)
+        self.device = torch.device(device)
+        self.lattices = random_lattices(size, spec, generator).to(self.device)
         self.nonfinite_replaced = 0
 
     def __len__(self) -> int:
@@ -575,19 +580,19 @@ class LatticePool:
         """Return (indices long [batch], lattices [batch, C, H, W]), ``fresh`` of them new."""
         if batch > len(self):
             raise ValueError(f"cannot sample {batch} lattices from a pool of {len(self)}")
-        index = torch.randperm(len(self), generator=self.generator)[:batch]
+        index = torch.randperm(len(self), generator=self.generator)[:batch].to(self.device)
         lattices = self.lattices[index].clone()
         if fresh:
-            lattices[:fresh] = random_lattices(fresh, self.spec, self.generator)
+            lattices[:fresh] = random_lattices(fresh, self.spec, self.generator).to(self.device)
         return index, lattices
 
     def put_back(self, index: Tensor, lattices: Tensor) -> int:
         """Write lattices [batch, C, H, W] back; return how many non-finite ones were replaced."""
-        lattices = lattices.detach().clone()
+        lattices = lattices.detach().to(self.device, copy=True)
         bad = ~torch.isfinite(lattices).flatten(1).all(dim=1)
         n_bad = int(bad.sum())
         if n_bad:
-            lattices[bad] = random_lattices(n_bad, self.spec, self.generator)
+            lattices[bad] = random_lattices(n_bad, self.spec, self.generator).to(self.device)
             self.nonfinite_replaced += n_bad
-        self.lattices[index] = lattices
+        self.lattices[index.to(self.device)] = lattices
         return n_bad

@@ -62,7 +62,7 @@ def random_positions(batch: int, n_cells: int, nca: NCA, generator: torch.Genera
     """Distinct random input cells per lattice, never on an output cell: long [batch, n_cells]."""
     spec = nca.spec
     scores = torch.rand(batch, spec.height * spec.width, generator=generator)
-    scores[:, flat_index(nca.output_cells, spec.width)] = 2.0
+    scores[:, flat_index(nca.output_cells, spec.width).cpu()] = 2.0
     return scores.argsort(dim=1)[:, :n_cells]
 
 
@@ -82,7 +82,7 @@ def driven_rollout(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, gene
     total, done = spec.corr_warmup + spec.corr_steps, 0
     while done < total:
         chunk = min(spec.input_period, total - done)
-        values = torch.rand(batch, 1, n_cells, generator=generator) * 2 - 1
+        values = (torch.rand(batch, 1, n_cells, generator=generator) * 2 - 1).to(x.device)
         record: list[Tensor] = []
         steps = chunk + 1 if nca.spec.post_process else chunk  # +1: the post-process step
         x = run_steps(params, x, values, positions, slots, nca.spec, steps, fire, record)
@@ -98,7 +98,7 @@ def measure_xi(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices
     generator = torch_generator(seed, "xi")
     fire = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
     with torch.no_grad():
-        x = random_lattices(lattices, nca.spec, generator).unsqueeze(1)
+        x = random_lattices(lattices, nca.spec, generator).unsqueeze(1).to(nca.input_cells.device)
         _, frames = driven_rollout(params, nca, x, spec, generator, fire)
         return float(criticality.correlation_length(frames, remove_spatial_mean=spec.remove_spatial_mean,
                                                     fit_max=spec.fit_max, floor=spec.xi_floor))
@@ -134,7 +134,7 @@ def mean_target_loss(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, po
         (task loss 0-dim, final lattices [B, 1, C, H, W]).
     """
     n_cells = positions.shape[-1]
-    values = torch.rand(x.shape[0], 1, n_cells, generator=generator) * 2 - 1
+    values = (torch.rand(x.shape[0], 1, n_cells, generator=generator) * 2 - 1).to(x.device)
     slots = torch.arange(nca.n_obs).repeat(nca.spec.input_repeat)
     x = run_steps(params, x, values, positions, slots, nca.spec, nca.spec.steps, fire)
     target = spec.target_scale * values.mean(dim=-1, keepdim=True)
@@ -142,11 +142,14 @@ def mean_target_loss(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, po
 
 
 def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
-             progress: records.Progress = records.no_progress) -> PretrainResult:
-    """Pre-train a fresh NCA with ``spec.pretrain.method``; return its weights and xi."""
+             progress: records.Progress = records.no_progress, device: str = "cpu") -> PretrainResult:
+    """Pre-train a fresh NCA with ``spec.pretrain.method``; return its weights (on the CPU) and xi.
+
+    The NCA and its lattices live on ``device``; every random draw is made on the CPU.
+    """
     p, nspec = spec.pretrain, spec.nca
-    nca = build_nca(spec, seed)
-    pool = LatticePool(p.pool_size, nspec, torch_generator(seed, "lattice"))
+    nca = build_nca(spec, seed).to(device)
+    pool = LatticePool(p.pool_size, nspec, torch_generator(seed, "lattice"), device)
     inputs, fire = torch_generator(seed, "inputs"), torch_generator(seed, "fire")
     trained = [param for name, param in nca.params.items()
                if not (p.method == "explicit" and p.explicit_task_weight == 0 and name in POST_PROCESS_PARAMS)]
@@ -189,7 +192,7 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
         log(step, values)
         progress(step, p.steps)
     final_loss = sum(task_losses[-50:]) / len(task_losses[-50:]) if task_losses else float("nan")
-    state = {name: param.detach().clone() for name, param in nca.params.items()}
+    state = {name: param.detach().cpu().clone() for name, param in nca.params.items()}
     return PretrainResult(state, xi, final_loss, succeeded(xi, spec), pool.nonfinite_replaced)
 
 

@@ -36,11 +36,13 @@ from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suf
 @dataclass(frozen=True)
 class Job:
     """One (experiment, variant, seed). ``cache_only``: pre-train into the cache and commit no run
-    folder (``ncactl pretrain`` of a train experiment, whose run folder belongs to ``ncactl train``)."""
+    folder (``ncactl pretrain`` of a train experiment, whose run folder belongs to ``ncactl train``).
+    ``device``: where its tensors live (``cpu`` or ``cuda``); not part of the run's identity."""
     spec: RunSpec
     seed: int
     scale: str = FULL_SCALE
     cache_only: bool = False
+    device: str = "cpu"
 
     @property
     def name(self) -> str:
@@ -101,7 +103,7 @@ def ensure_pretrained(job: Job, store: Store, progress: records.Progress) -> Pat
         cached = store.cached_pretrain(key)
         if cached is None:
             inner = RunRecorder()
-            result = pretrain(job.spec, job.seed, inner.logger("pretrain"), progress)
+            result = pretrain(job.spec, job.seed, inner.logger("pretrain"), progress, device=job.device)
             info = {"final_xi": result.final_xi, "final_loss": result.final_loss, "succeeded": result.succeeded,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,
                     "method": job.spec.pretrain.method}
@@ -179,7 +181,7 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
                 from ncactl.ddqn import train_ddqn as train
             else:
                 from ncactl.es import train_es as train
-            result = train(spec, job.seed, state, recorder.logger("train"), progress)
+            result = train(spec, job.seed, state, recorder.logger("train"), progress, device=job.device)
             for step, episode, env_seed, score, length in result.evals:
                 recorder.add_eval("validation", step, episode, env_seed, score, length)
             summary = run_summary(spec, result.curve_steps, result.curve_scores, info)

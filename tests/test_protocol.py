@@ -12,6 +12,7 @@ import mlflow
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+import torch
 import yaml
 from typer.testing import CliRunner
 
@@ -230,9 +231,10 @@ def trained_run(tiny_file: Path, tmp_path: Path) -> Path:
     (["train", "table3", "--variant", "bogus"], ["standard", "implicit"]),
     (["train", "bogus"], ["table3", "table2"]),
     (["ablate", "--backend", "bogus"], ["local", "ray"]),
+    (["train", "table3", "--device", "bogus"], ["cpu", "cuda"]),
     (["report", "--scale", "bogus", "--no-sync-mlflow"], ["full", "smoke"]),
 ], ids=["evaluate-weights", "reach-weights", "evaluate-condition", "evaluate-delete-input", "train-backend",
-        "train-scale", "train-variant", "train-experiment", "ablate-backend", "report-scale"])
+        "train-scale", "train-variant", "train-experiment", "ablate-backend", "train-device", "report-scale"])
 def test_every_enumerated_option_rejects_an_unknown_value_with_exit_2_and_the_choices(
         tiny_file: Path, trained_run: Path, tmp_path: Path, args: list[str], choices: list[str]) -> None:
     before = sorted((p.name, p.stat().st_mtime_ns) for p in trained_run.iterdir())
@@ -410,3 +412,13 @@ def test_the_mlp_control_and_a_sensitivity_experiment_run_and_report(tiny_file: 
     assert rows.loc["implicit-batch", "baseline"] == "implicit" and rows.loc["implicit-batch", "setting"] == "ddqn.batch"
     assert rows.loc["mlp", "setting"] == "(baseline)"
     assert not any(c.startswith("paper") for c in table.columns)
+
+
+def test_device_cuda_without_a_gpu_exits_2_before_any_work(tiny_file: Path, tmp_path: Path) -> None:
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA GPU")
+    result = CliRunner().invoke(app, ["train", "table3", "--device", "cuda", "--experiments", str(tiny_file),
+                                      "--results", str(tmp_path / "results")])
+    assert result.exit_code == 2, result.output
+    assert "no CUDA GPU" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "results" / "runs").exists()
