@@ -47,6 +47,7 @@ report: $(STAMP)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run
+	$(PY) -m benchmarks.readme
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -34,11 +34,11 @@ from ncactl.specs import RunSpec
 class Learner:
     """Policy, target, optimiser, lattice pool, fire stream and a fixed transition batch for one spec."""
 
-    def __init__(self, spec: RunSpec, seed: int = 0):
+    def __init__(self, spec: RunSpec, seed: int = 0, n_obs: int = 4, n_actions: int = 2):
         d = spec.ddqn
         self.spec, self.d = spec, d
         generator = torch.Generator().manual_seed(seed)
-        self.policy = NCA(spec.nca, 4, 2, generator)
+        self.policy = NCA(spec.nca, n_obs, n_actions, generator)
         with torch.no_grad():
             for p in self.policy.params.values():  # generic weights: the zero update layer would stop gradients
                 p.add_(0.1 * torch.randn(p.shape, generator=generator))
@@ -47,9 +47,9 @@ class Learner:
         self.lattices = LatticePool(d.lattice_pool, spec.nca, torch.Generator().manual_seed(seed + 1))
         rng = np.random.default_rng(seed)
         b = d.batch
-        self.batch = (torch.from_numpy(rng.uniform(-1, 1, (b, 4)).astype(np.float32)),
-                      torch.from_numpy(rng.integers(0, 2, b)), torch.ones(b),
-                      torch.from_numpy(rng.uniform(-1, 1, (b, 4)).astype(np.float32)),
+        self.batch = (torch.from_numpy(rng.uniform(-1, 1, (b, n_obs)).astype(np.float32)),
+                      torch.from_numpy(rng.integers(0, n_actions, b)), torch.ones(b),
+                      torch.from_numpy(rng.uniform(-1, 1, (b, n_obs)).astype(np.float32)),
                       torch.from_numpy((rng.random(b) < 0.05).astype(np.float32)))
         self.fire = torch.Generator().manual_seed(seed + 2)
 

@@ -168,7 +168,7 @@ class Result:
                 "met": self.met, "unit": self.unit, "note": self.note, **self.extra}
 
 
-def _fmt(v: float | None) -> str:
+def fmt(v: float | None) -> str:
     if v is None:
         return "-"
     if isinstance(v, bool):
@@ -192,9 +192,9 @@ def table(rows: list[Result], title: str) -> str:
     header = ("name", "value", "unit", "reference", "ratio", "goal", "met")
     body = []
     for r in rows:
-        goal = "-" if r.goal is None else f"{r.op} {_fmt(r.goal)}"
+        goal = "-" if r.goal is None else f"{r.op} {fmt(r.goal)}"
         met = "-" if r.met is None else ("yes" if r.met else "NO")
-        body.append((r.name, _fmt(r.value), r.unit, _fmt(r.reference), _fmt(r.ratio), goal, met))
+        body.append((r.name, fmt(r.value), r.unit, fmt(r.reference), fmt(r.ratio), goal, met))
     widths = [max(len(str(line[i])) for line in [header, *body]) for i in range(len(header))]
     lines = [title, "  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)),
              "  ".join("-" * w for w in widths)]

@@ -8,7 +8,8 @@ gradients with respect to the lattice and every trainable tensor):
 
 - sobel family (reference: ncactl sobel): the fixed depthwise filters and the first 1x1 layer
   are one linear map, folded exactly into a single full 3x3 conv (NCHW and channels-last);
-- learned family (reference: ncactl learned, the project's default): ncactl as is (population
+- learned family (reference: ncactl learned, the project's default, on the layout training gives
+  it: cells-last from 32 lattices, so its 1x1 layers are matmuls): ncactl's training path (population
   grouped convs with P = 1), plain convs without the population reshapes, channels-last,
   channels-last 3x3 conv + the 1x1 layers as matmuls on the NHWC buffer, unfold + matmul,
   torch.compile, and ncactl under no_grad instead of inference_mode;
@@ -193,7 +194,9 @@ def candidates(spec: NCASpec, x: Tensor, learned: dict[str, Tensor], sobel: dict
     s_names = ("x", "hidden_w", "hidden_b", "update_w", "update_b")
     l_names = ("x", "perceive_w", "perceive_b", "hidden_w", "hidden_b", "update_w", "update_b")
     s_ncactl = (_leaf(x.unsqueeze(1)), *(_leaf(sobel[k].unsqueeze(0)) for k in s_names[1:]))
-    l_ncactl = (_leaf(x.unsqueeze(1)), *(_leaf(learned[k].unsqueeze(0)) for k in l_names[1:]))
+    # the layout training gives update_delta (run_steps: cells-last from nca.CELLS_LAST_FROM lattices)
+    trained = nca.cells_last(x.unsqueeze(1)) if x.shape[0] >= nca.CELLS_LAST_FROM else _leaf(x.unsqueeze(1))
+    l_ncactl = (trained, *(_leaf(learned[k].unsqueeze(0)) for k in l_names[1:]))
     l_conv = (_leaf(x), _leaf(learned["perceive_w"]), _leaf(learned["perceive_b"]),
               _leaf(learned["hidden_w"][:, :, None, None]), _leaf(learned["hidden_b"]),
               _leaf(learned["update_w"][:, :, None, None]), _leaf(learned["update_b"]))
@@ -217,7 +220,7 @@ def candidates(spec: NCASpec, x: Tensor, learned: dict[str, Tensor], sobel: dict
         Candidate("sobel: folded 3x3 conv channels_last", "sobel", fold, s_fold_cl, s_names, f_layers),
         Candidate("sobel: update_delta_fast (drop-in)", "sobel", ncactl_fn(sobel_spec, fast_nca.update_delta_fast),
                   s_ncactl, s_names, f_layers),
-        Candidate("learned: ncactl as is (reference)", "learned", ncactl_fn(learned_spec), l_ncactl, l_names, l_layers),
+        Candidate("learned: ncactl training path (reference)", "learned", ncactl_fn(learned_spec), l_ncactl, l_names, l_layers),
         Candidate("learned: plain convs NCHW", "learned", learned_plain, l_conv, l_names, l_layers),
         Candidate("learned: channels_last convs", "learned", learned_plain, l_conv_cl, l_names, l_layers),
         Candidate("learned: channels_last 3x3 + matmul 1x1", "learned", learned_cl_matmul, l_mm, l_names, l_layers),
@@ -372,7 +375,7 @@ def run(spec: NCASpec, *, reps: int = 5, chunk_s: float = 0.04, use_compile: boo
                     + (f" ({error})" if error else ""))
             cands = {c.name: c for c in candidates(spec, x, learned, sobel, compiled)}
             refs = {"sobel": cands["sobel: ncactl (naive reference)"],
-                    "learned": cands["learned: ncactl as is (reference)"]}
+                    "learned": cands["learned: ncactl training path (reference)"]}
             for backward in (False, True):
                 probe = torch.rand(batch, written, spec.height, spec.width, generator=generator)
                 checks = {c.name: max_abs_diff(c, refs[c.family], backward, probe) for c in cands.values()}
@@ -386,8 +389,8 @@ def run(spec: NCASpec, *, reps: int = 5, chunk_s: float = 0.04, use_compile: boo
                     def no_grad_call(c=ref):
                         with torch.no_grad():
                             return c.fn(*c.inputs)
-                    calls["learned: ncactl as is, no_grad"] = no_grad_call
-                    checks["learned: ncactl as is, no_grad"] = (0.0, 0.0)
+                    calls["learned: ncactl training path, no_grad"] = no_grad_call
+                    checks["learned: ncactl training path, no_grad"] = (0.0, 0.0)
                 timings = interleaved(calls, reps=reps, chunk_s=chunk_s)
                 for name, timing in timings.items():
                     diff, relative = checks[name]
@@ -452,6 +455,21 @@ def summary_rows(measured: list[Measured], peak_gflops: float) -> list[Result]:
                 goal = 0.25 if (not backward and batch >= 256) else None
                 rows.append(Result(f"nca_{mode}_b{batch}_{family}_peak_fraction", gf, "GFLOP/s", peak_gflops,
                                    goal=goal, note=f"best exact: {b.name}", extra={"best": b.name}))
+    return rows
+
+
+def training_path_rows(measured: list[Measured], peak_gflops: float) -> list[Result]:
+    """The path training uses (ncactl's update_delta on run_steps's layout) at the largest batch
+    against the matmul peak; fwd+bwd is the learning step's, with its goal."""
+    rows = []
+    batch = max(BATCHES)
+    for backward in (False, True):
+        m = next(m for m in measured if m.batch == batch and m.backward == backward
+                 and m.name == "learned: ncactl training path (reference)")
+        gf = m.flops / m.seconds / 1e9
+        mode = "fwdbwd" if backward else "fwd"
+        rows.append(Result(f"nca_{mode}_b{batch}_peak_fraction", gf, "GFLOP/s", peak_gflops,
+                           goal=0.5 if backward else None, note=f"the training path: {m.name}"))
     return rows
 
 

@@ -1,6 +1,6 @@
 """Run every benchmark, print the tables, write results/bench/latest.json (``make bench``).
 
-    python -m benchmarks.run [--only nca,population,ddqn,validation,jobs,memory] [--no-compile]
+    python -m benchmarks.run [--only nca,population,ddqn,validation,budget,jobs,memory] [--no-compile]
                              [--no-profile] [--quick] [--out results/bench/latest.json]
 
 One torch thread (the project's rule: one thread per worker) except where a benchmark compares
@@ -21,12 +21,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
-from benchmarks import ddqn_step, jobs, memory, nca_step, population, validation  # noqa: E402
+from benchmarks import budget, ddqn_step, jobs, memory, nca_step, population, validation  # noqa: E402
 from benchmarks.harness import LoadMonitor, Result, machine_info, table, write_json  # noqa: E402
 from ncactl.specs import load_experiments  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-ALL = ("nca", "population", "ddqn", "validation", "jobs", "memory")
+ALL = ("nca", "population", "ddqn", "validation", "budget", "jobs", "memory")
 
 
 def log(text: str = "") -> None:
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             "'diff abs/rel' compares with the family's reference (output and every gradient); "
             "'spread' = (slowest - fastest repetition) / median")
         log(nca_step.candidate_table(measured, peak))
-        summary = nca_step.summary_rows(measured, peak)
+        summary = nca_step.summary_rows(measured, peak) + nca_step.training_path_rows(measured, peak)
         log(table(summary, "NCA step goals (best exact candidate per family)"))
         results += summary
         results.append(Result("matmul_peak_fp32_1thread", peak, "GFLOP/s",
@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         log(table(rows, "ES generation"))
         results += rows
         details["population"] = info
+        es_step = info["ms_per_lattice_env_step"]["batched"] / 1e3
 
     if "validation" in chosen:
         section("7. a validation: its episodes in one batch vs one by one, and vs 0.2.0")
@@ -155,6 +156,24 @@ def main(argv: list[str] | None = None) -> int:
         details["ddqn"] = {k: v for k, v in info.items() if k != "profile"}
         if "profile" in info:
             details["ddqn"]["profile_fractions"] = info["profile"]["fractions"]
+
+    if "budget" in chosen:
+        section("8. the whole make reproduce at scale full, from unit costs")
+        if "population" not in chosen:
+            es_run = experiments.resolve("table5", "es", "full")
+            _, info = population.run(es_run.nca, es_run.es, episodes=es_run.es.episodes, reps=1)
+            es_step = info["ms_per_lattice_env_step"]["batched"] / 1e3
+        if peak is None:
+            peak, _ = nca_step.matmul_peak()
+        rows, info = budget.run(experiments, ROOT / "results", es_step, peak)
+        log("jobs: " + ", ".join(f"{k} x{v}" for k, v in info["jobs"].items()))
+        log("minutes per job: " + ", ".join(f"{k} {v:.1f}" for k, v in info["minutes_per_job"].items()))
+        log("unit CPU seconds: " + ", ".join(f"{k} {v:.4f}" for k, v in info["unit_cpu_seconds"].items()))
+        log("mean episode lengths stored by the first reproduction: "
+            + ", ".join(f"{k} {v:.0f}" for k, v in info["stored_mean_episode_lengths"].items()))
+        log(table(rows, "budget"))
+        results += rows
+        details["budget"] = info
 
     if "jobs" in chosen:
         section("4-5. parallel jobs, and the store's share of a smoke run")

@@ -34,14 +34,14 @@ class Upright:
     """A batched CartPole whose pole is held up: observations near upright, every episode lasts
     ``max_steps`` steps (the ``BatchedEnv`` interface of ``ncactl.envs``)."""
 
-    def __init__(self, n: int, max_steps: int) -> None:
-        self.n, self.max_steps = n, max_steps
+    def __init__(self, n: int, max_steps: int, obs_dim: int = 4) -> None:
+        self.n, self.max_steps, self.obs_dim = n, max_steps, obs_dim
         self.length = np.zeros(n, dtype=np.int64)
         self.score = np.zeros(n)
         self._rngs: list[np.random.Generator] = []
 
     def _obs(self) -> np.ndarray:  # each episode's observations from its own seed
-        return np.stack([rng.uniform(-0.05, 0.05, 4) for rng in self._rngs]).astype(np.float32)
+        return np.stack([rng.uniform(-0.05, 0.05, self.obs_dim) for rng in self._rngs]).astype(np.float32)
 
     def reset(self, seeds) -> np.ndarray:
         self.length[:] = 0
@@ -57,14 +57,15 @@ class Upright:
         pass
 
 
-def upright(n: int, max_steps: int) -> Upright:
-    return Upright(n, max_steps)
+def upright(n: int, max_steps: int, obs_dim: int = 4) -> Upright:
+    return Upright(n, max_steps, obs_dim)
 
 
 @contextlib.contextmanager
-def never_falling():
+def never_falling(obs_dim: int = 4):
+    """``evaluate.run_episodes`` on :class:`Upright` episodes while active (any env id)."""
     original = evaluate.make_batched_env
-    evaluate.make_batched_env = lambda env_id, n, max_steps: upright(n, max_steps)
+    evaluate.make_batched_env = lambda env_id, n, max_steps: upright(n, max_steps, obs_dim)
     try:
         yield
     finally:
