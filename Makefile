@@ -58,6 +58,7 @@ report: $(STAMP)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run
+	$(PY) -m benchmarks.readme
 
 # do forced CPU kernels change a short training's bytes, at what cost? (README, reproducibility)
 cross-cpu: $(STAMP)

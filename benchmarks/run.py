@@ -1,6 +1,6 @@
 """Run every benchmark, print the tables, write results/bench/latest.json (``make bench``).
 
-    python -m benchmarks.run [--only nca,population,ddqn,jobs,memory] [--no-compile]
+    python -m benchmarks.run [--only nca,population,ddqn,validation,budget,jobs,memory] [--no-compile]
                              [--no-profile] [--quick] [--out results/bench/latest.json]
 
 One torch thread (the project's rule: one thread per worker) except where a benchmark compares
@@ -21,12 +21,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
-from benchmarks import ddqn_step, jobs, memory, nca_step, population  # noqa: E402
+from benchmarks import budget, ddqn_step, jobs, memory, nca_step, population, validation  # noqa: E402
 from benchmarks.harness import LoadMonitor, Result, machine_info, table, write_json  # noqa: E402
 from ncactl.specs import load_experiments  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-ALL = ("nca", "population", "ddqn", "jobs", "memory")
+ALL = ("nca", "population", "ddqn", "validation", "budget", "jobs", "memory")
 
 
 def log(text: str = "") -> None:
@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         log()
         log(f"== {title} " + "=" * max(0, 86 - len(title)))
 
+    peak = None
     if "nca" in chosen:
         section("1. matmul peak and NCA step throughput")
         nca_spec = full.nca
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             "'diff abs/rel' compares with the family's reference (output and every gradient); "
             "'spread' = (slowest - fastest repetition) / median")
         log(nca_step.candidate_table(measured, peak))
-        summary = nca_step.summary_rows(measured, peak)
+        summary = nca_step.summary_rows(measured, peak) + nca_step.training_path_rows(measured, peak)
         log(table(summary, "NCA step goals (best exact candidate per family)"))
         results += summary
         results.append(Result("matmul_peak_fp32_1thread", peak, "GFLOP/s",
@@ -106,35 +107,47 @@ def main(argv: list[str] | None = None) -> int:
         details["nca_candidates"] = nca_step.candidate_rows(measured, peak)
 
     if "population" in chosen:
-        section("2. ES population evaluation: stacked population vs one by one")
-        rows, info = population.run(full.nca, reps=2 if args.quick else 3)
+        section("2. one ES generation: the population in one batch vs one by one")
+        if peak is None:
+            peak, _ = nca_step.matmul_peak()
+        es_run = experiments.resolve("table5", "es", "full")
+        rows, info = population.run(es_run.nca, es_run.es, episodes=es_run.es.episodes, reps=2 if args.quick else 3,
+                                    peak_gflops=peak)
         log(f"{info['members']} individuals x {info['episodes']} episodes, max_steps {info['max_steps']}, "
-            f"fire_rate 1.0: mean score {info['score_mean']:.1f}, longest {info['score_max']}")
-        log(f"lattice env-steps computed: stacked {info['batched_lattice_steps']} (every lattice until the last "
-            f"episode ends), one by one {info['one_by_one_lattice_steps']:.0f}, in running episodes "
-            f"{info['useful_lattice_steps']:.0f}")
-        per = info["seconds_per_lattice_env_step"]
-        log("CPU seconds per computed lattice env-step (24 NCA steps of one lattice): "
-            + ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in per.items()))
-        log(f"fitness check: episodes whose score differs from one-by-one {info['mismatched_episodes']} of "
-            f"{info['members'] * info['episodes']}, largest score difference {info['max_abs_score_diff']}; "
-            f"first env step Q: max |diff| {info['first_step_q_max_abs_diff']:.1e} "
-            f"({info['first_step_q_max_rel_diff']:.1e} of max |Q|)")
+            f"fire rate {info['fire_rate']}: mean score {info['score_mean']:.1f}, longest {info['score_max']}; "
+            f"{info['lattice_env_steps']:.0f} lattice env-steps")
+        per = info["ms_per_lattice_env_step"]
+        log("CPU ms per lattice env-step (N NCA steps of one lattice): " + ", ".join(f"{k} {v:.2f}" for k, v in per.items()))
+        log(f"fitness of every individual batched == one by one, bit for bit: {info['fitness_equal']}")
         log(f"during the runs: {load_line(info['other_cores_busy'])}")
-        log(table(rows, "ES population"))
+        log(table(rows, "ES generation"))
         results += rows
         details["population"] = info
+        es_step = info["ms_per_lattice_env_step"]["batched"] / 1e3
+
+    if "validation" in chosen:
+        section("7. a validation: its episodes in one batch vs one by one, and vs 0.2.0")
+        rows, info = validation.run(full.nca, reps=2 if args.quick else 3)
+        log(f"{info['episodes']} episodes x {info['max_steps']} steps; ms per env step: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in info["ms_per_env_step"].items()))
+        log(f"episode 0 batched == alone, bit for bit: {info['episode_0_bit_identical_alone']}")
+        log(f"during the runs: {load_line(info['other_cores_busy'])}")
+        log(table(rows, "validation"))
+        results += rows
+        details["validation"] = info
 
     if "ddqn" in chosen:
-        section("3. DDQN optimisation step: lattices folded into the batch vs a loop over them")
-        rows, info = ddqn_step.run(full, reps=min(reps, 5), with_profile=not args.no_profile)
-        log(f"{info['shape']}; equality (fire_rate 1.0, same lattices): {info['equality']}")
+        section("3. DDQN learning step at the defaults: ncactl vs the frozen 0.2.0 step")
+        if "nca" not in chosen:
+            peak, _ = nca_step.matmul_peak()
+        rows, info = ddqn_step.run(full, reps=min(reps, 5), with_profile=not args.no_profile, peak_gflops=peak)
+        log(f"{info['shape']}; {info['step_gflop']:.1f} GFLOP per step; equality with 0.2.0: {info['equality']}")
         log(f"during the runs: {load_line(info['other_cores_busy'])}")
         log(table(rows, "DDQN step"))
         if "profile" in info:
             prof = info["profile"]
-            log(f"profile of the folded step (ncactl as is; {prof['step_ms_under_profiler']:.0f} ms per step under "
-                "the profiler, top-level ranges, children included):")
+            log(f"profile of ncactl's step ({prof['step_ms_under_profiler']:.0f} ms per step under the profiler, "
+                "self time by operator group):")
             for key, share in prof["fractions"].items():
                 log(f"  {100 * share:5.1f}%  {key}")
             log("top operators by self CPU time:")
@@ -143,6 +156,24 @@ def main(argv: list[str] | None = None) -> int:
         details["ddqn"] = {k: v for k, v in info.items() if k != "profile"}
         if "profile" in info:
             details["ddqn"]["profile_fractions"] = info["profile"]["fractions"]
+
+    if "budget" in chosen:
+        section("8. the whole make reproduce at scale full, from unit costs")
+        if "population" not in chosen:
+            es_run = experiments.resolve("table5", "es", "full")
+            _, info = population.run(es_run.nca, es_run.es, episodes=es_run.es.episodes, reps=1)
+            es_step = info["ms_per_lattice_env_step"]["batched"] / 1e3
+        if peak is None:
+            peak, _ = nca_step.matmul_peak()
+        rows, info = budget.run(experiments, ROOT / "results", es_step, peak)
+        log("jobs: " + ", ".join(f"{k} x{v}" for k, v in info["jobs"].items()))
+        log("minutes per job: " + ", ".join(f"{k} {v:.1f}" for k, v in info["minutes_per_job"].items()))
+        log("unit CPU seconds: " + ", ".join(f"{k} {v:.4f}" for k, v in info["unit_cpu_seconds"].items()))
+        log("mean episode lengths stored by the first reproduction: "
+            + ", ".join(f"{k} {v:.0f}" for k, v in info["stored_mean_episode_lengths"].items()))
+        log(table(rows, "budget"))
+        results += rows
+        details["budget"] = info
 
     if "jobs" in chosen:
         section("4-5. parallel jobs, and the store's share of a smoke run")

@@ -15,13 +15,15 @@ for each of the P parameter sets.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ncactl import cells
 from ncactl.layout import io_layout
-from ncactl.seeding import uniform
+from ncactl.seeding import RandomSource, uniform, uniform_steps
 from ncactl.specs import NCASpec
 
 Params = dict[str, Tensor]
@@ -204,6 +206,30 @@ def stack_params(members: list[Params]) -> Params:
 
 
 # ----------------------------------------------------------------------------- forward
+#
+# Two layouts of the same logical lattices [B, P, C, H, W] (``run_steps``'s ``layout``):
+#
+# - "auto", the 0.2.0 numbers, used by training and pre-training: from 32 lattices the memory is
+#   cells-last, [B, H, W, P, C], so the [B, P*C, H, W] views the 3x3 convs see are channels_last
+#   (oneDNN runs them 1.2-1.5x faster, benchmarks/nca_step.py) and the per-cell layers are
+#   matmuls on the cells' rows (ncactl.cells); below 32 lattices the memory stays contiguous.
+# - "cells": cells-last at any batch, every layer a channels_last conv or its matmul form, whose
+#   numbers for a lattice do not depend on the batch or population around it. Evaluation uses it
+#   (an episode scores the same alone or in any batch, bit for bit), and small batches run the
+#   perception as an im2col matmul, 2x faster than oneDNN there.
+
+CELLS_LAST_FROM = 32
+"""With ``layout="auto"``, batches of at least this many lattices are laid out cells-last."""
+
+
+def cells_last(x: Tensor) -> Tensor:
+    """The same lattices [B, P, C, H, W] stored as [B, H, W, P, C] (channels innermost)."""
+    return x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
+
+
+def _is_cells_last(x: Tensor) -> bool:
+    return x.permute(0, 3, 4, 1, 2).is_contiguous()
+
 
 def _pointwise(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     """Per-cell linear layer for every population member.
@@ -223,14 +249,8 @@ def _pointwise(y: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     return out.view(p, o, b, h * w).permute(2, 0, 1, 3).reshape(b, p * o, h, w)
 
 
-def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
-    """f(perceive(x)) for every lattice and population member.
-
-    Args:
-        x: [B, P, C, H, W].
-    Returns:
-        dx: [B, P, C_w, H, W] with C_w = C - 1 (post-process on) or C.
-    """
+def _perceive(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
+    """The perception of every cell as a conv: x [B, P, C, H, W] -> [B, P*F, H, W] (learned: ReLU'd)."""
     b, p, c, h, w = x.shape
     flat = x.reshape(b, p * c, h, w)
     if spec.boundary == "circular":
@@ -239,25 +259,91 @@ def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
         padding = 1
     if spec.perception == "learned":
         kernel = params["perceive_w"]
-        perceived = F.relu(F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3),
-                                    params["perceive_b"].reshape(-1), padding=padding, groups=p))
+        return F.conv2d(flat, kernel.reshape(p * kernel.shape[1], c, 3, 3), params["perceive_b"].reshape(-1),
+                        padding=padding, groups=p).relu_()
+    bank = _sobel_bank(c).to(x).repeat(p, 1, 1, 1)
+    return F.conv2d(flat, bank, padding=padding, groups=p * c)
+
+
+def _rows(y: Tensor) -> Tensor:
+    """The cells' rows of a channels_last [B, K, H, W]: a [B*H*W, K] view."""
+    b, k, h, w = y.shape
+    return y.permute(0, 2, 3, 1).reshape(b * h * w, k)
+
+
+def inference_delta(params: Params, spec: NCASpec, shape: tuple[int, ...]) -> Callable[[Tensor], Tensor]:
+    """f for cells-last lattices of ``shape`` (B, P, C, H, W) outside autograd, weights laid out once.
+
+    Below ``CELLS_LAST_FROM`` lattices the learned perception (zero padding) is the im2col matmul,
+    otherwise the channels_last conv; the per-cell layers are matmuls on the rows
+    (:mod:`ncactl.cells`). The same numbers as :func:`update_delta` on the same lattices.
+
+    Returns:
+        ``delta(x [B, P, C, H, W]) -> dx [B, P, C_w, H, W]``, memory [B, H, W, P, C_w].
+    """
+    b, p, _, h, w = shape
+    hidden = cells.PerMember(params["hidden_w"], params["hidden_b"])
+    update = cells.PerMember(params["update_w"], params["update_b"])
+    if spec.perception == "learned" and spec.boundary != "circular" and b < CELLS_LAST_FROM:
+        im2col = cells.Im2colPerception(params["perceive_w"], params["perceive_b"])
+
+        def perceive(x: Tensor) -> Tensor:
+            return im2col(x.permute(0, 3, 4, 1, 2))
     else:
-        bank = _sobel_bank(c).to(x.dtype).repeat(p, 1, 1, 1)
-        perceived = F.conv2d(flat, bank, padding=padding, groups=p * c)
-    hidden = F.relu(_pointwise(perceived, params["hidden_w"], params["hidden_b"]))
-    delta = _pointwise(hidden, params["update_w"], params["update_b"])
-    return delta.reshape(b, p, -1, h, w)
+        def perceive(x: Tensor) -> Tensor:
+            return _rows(_perceive(params, x, spec)).view(b * h * w, p, -1)
+
+    def delta(x: Tensor) -> Tensor:
+        rows = update(hidden(perceive(x), relu=True), relu=False)  # [B*H*W, P, C_w]
+        return rows.view(b, h, w, p, -1).permute(0, 3, 4, 1, 2)
+
+    return delta
 
 
-def post_process(params: Params, x: Tensor) -> Tensor:
-    """Per-cell channel attention over channels 0..C-2, then a 1x1 conv to the output channel.
+def update_delta(params: Params, x: Tensor, spec: NCASpec) -> Tensor:
+    """f(perceive(x)) for every lattice and population member.
+
+    On cells-last lattices the per-cell layers are matmuls on the cells' rows (:mod:`ncactl.cells`;
+    under autograd for P = 1, with the 1x1 convs' gradients); elsewhere 1x1 convs (P = 1) or
+    batched matmuls.
 
     Args:
         x: [B, P, C, H, W].
     Returns:
+        dx: [B, P, C_w, H, W] with C_w = C - 1 (post-process on) or C (its update layer's rows).
+    """
+    b, p, _, h, w = x.shape
+    cells_last_x = _is_cells_last(x)
+    if cells_last_x and not cells.needs_grad(x, *params.values()):
+        return inference_delta(params, spec, x.shape)(x)
+    perceived = _perceive(params, x, spec)
+    if cells_last_x and p == 1:  # the training step: autograd-capable matmuls with the convs' gradients
+        shape = (b, h, w)
+        hidden = cells.cell_linear(_rows(perceived), params["hidden_w"][0], params["hidden_b"][0], shape, relu=True)
+        delta = cells.cell_linear(hidden, params["update_w"][0], params["update_b"][0], shape, relu=False)
+        return delta.view(b, h, w, 1, -1).permute(0, 3, 4, 1, 2)
+    hidden = _pointwise(perceived, params["hidden_w"], params["hidden_b"]).relu_()
+    delta = _pointwise(hidden, params["update_w"], params["update_b"])
+    return delta.reshape(b, p, -1, h, w)
+
+
+def post_process(params: Params, x: Tensor, rows: bool = False) -> Tensor:
+    """Per-cell channel attention over channels 0..C-2, then a 1x1 conv to the output channel.
+
+    Args:
+        x: [B, P, C, H, W].
+        rows: cells-last ``x`` outside autograd: the layers as matmuls on the cells' rows (the
+            ``"cells"`` layout's numbers); otherwise 1x1 convs on a contiguous copy (0.2.0's).
+    Returns:
         the new output channel, [B, P, 1, H, W].
     """
     b, p, c, h, w = x.shape
+    if rows:
+        info = x.permute(0, 3, 4, 1, 2).reshape(b * h * w, p, c)[..., :-1]  # a view: [B*H*W, P, C-1]
+        squeezed = cells.PerMember(params["squeeze_w"], params["squeeze_b"])(info, relu=True)
+        gate = torch.sigmoid(cells.PerMember(params["expand_w"], params["expand_b"])(squeezed, relu=False))
+        out = cells.PerMember(params["readout_w"], params["readout_b"])(info * gate, relu=False)
+        return out.view(b, h, w, p, 1).permute(0, 3, 4, 1, 2)
     info = x[:, :, :-1].reshape(b, p * (c - 1), h, w)
     squeezed = F.relu(_pointwise(info, params["squeeze_w"], params["squeeze_b"]))
     gate = torch.sigmoid(_pointwise(squeezed, params["expand_w"], params["expand_b"]))
@@ -265,7 +351,8 @@ def post_process(params: Params, x: Tensor) -> Tensor:
     return out.reshape(b, p, 1, h, w)
 
 
-def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor) -> Tensor:
+def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor,
+                  batch_independent: bool = False) -> Tensor:
     """What each input cell holds in channels 0..C-2.
 
     New architecture: the slot's pre-process MLP (1 -> e -> e -> C-1) of the cell's scalar.
@@ -273,16 +360,25 @@ def input_vectors(params: Params, values: Tensor, spec: NCASpec, slots: Tensor) 
 
     Args:
         values: [B, P, K] scalar per input cell; slots: long [K], the observation slot of each cell.
+        batch_independent: sum the layers' products by an explicit reduction instead of a matmul,
+            whose kernel (and summation order) changes with the number of rows: each lattice's
+            vectors then do not depend on the batch around it (the ``"cells"`` layout).
     Returns:
         [B, P, K, C-1].
     """
     if not spec.pre_process:
-        marker = torch.ones(*values.shape, spec.channels - 2, dtype=values.dtype)
+        marker = values.new_ones(*values.shape, spec.channels - 2)
         return torch.cat([values.unsqueeze(-1), marker], dim=-1)
+
+    def layer(h: Tensor, weight: Tensor) -> Tensor:  # [B, P, K, e] x [P, K, e, f] -> [B, P, K, f]
+        if batch_independent:
+            return (h.unsqueeze(-1) * weight).sum(dim=-2)
+        return torch.einsum("bpke,pkef->bpkf", h, weight)
+
     w1, b1 = params["pre_w1"][:, slots], params["pre_b1"][:, slots]  # [P, K, 1, e], [P, K, e]
     h1 = F.relu(values.unsqueeze(-1) * w1[:, :, 0].unsqueeze(0) + b1.unsqueeze(0))
-    h2 = F.relu(torch.einsum("bpke,pkef->bpkf", h1, params["pre_w2"][:, slots]) + params["pre_b2"][:, slots])
-    return torch.einsum("bpke,pkef->bpkf", h2, params["pre_w3"][:, slots]) + params["pre_b3"][:, slots]
+    h2 = F.relu(layer(h1, params["pre_w2"][:, slots]) + params["pre_b2"][:, slots])
+    return layer(h2, params["pre_w3"][:, slots]) + params["pre_b3"][:, slots]
 
 
 def clamp_inputs(x: Tensor, vectors: Tensor, positions: Tensor) -> tuple[Tensor, Tensor]:
@@ -294,24 +390,44 @@ def clamp_inputs(x: Tensor, vectors: Tensor, positions: Tensor) -> tuple[Tensor,
         keep: [B, 1, C, H*W] (0 on channels 0..C-2 of input cells); write: [B, P, C, H*W].
     """
     b, p, c, h, w = x.shape
+    positions = positions.to(x.device)
     if positions.dim() == 1:
         positions = positions.expand(b, -1)
-    keep_info = torch.ones(b, 1, c - 1, h * w, dtype=x.dtype)
+    keep_info = x.new_ones(b, 1, c - 1, h * w)
     keep_info = keep_info.scatter(3, positions[:, None, None, :].expand(b, 1, c - 1, -1), 0.0)
-    keep = torch.cat([keep_info, torch.ones(b, 1, 1, h * w, dtype=x.dtype)], dim=2)
+    keep = torch.cat([keep_info, x.new_ones(b, 1, 1, h * w)], dim=2)
     index = positions[:, None, None, :].expand(b, p, c - 1, -1)
-    write_info = torch.zeros(b, p, c - 1, h * w, dtype=x.dtype).scatter(3, index, vectors.transpose(2, 3))
-    write = torch.cat([write_info, torch.zeros(b, p, 1, h * w, dtype=x.dtype)], dim=2)
+    write_info = x.new_zeros(b, p, c - 1, h * w).scatter(3, index, vectors.transpose(2, 3))
+    write = torch.cat([write_info, x.new_zeros(b, p, 1, h * w)], dim=2)
     return keep, write
 
 
+def _f_params(params: Params, spec: NCASpec) -> Params:
+    """The parameters f runs with: with the post-process, a zero row appended to the update layer,
+    so f writes all C channels, the output channel's update exactly zero (the same numbers as
+    concatenating a zero dx)."""
+    if not spec.post_process:
+        return params
+    weight, bias = params["update_w"], params["update_b"]
+    p, _, i = weight.shape
+    return {**params, "update_w": torch.cat([weight, weight.new_zeros(p, 1, i)], dim=1),
+            "update_b": torch.cat([bias, bias.new_zeros(p, 1)], dim=1)}
+
+
 def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slots: Tensor,
-              spec: NCASpec, steps: int, generator: torch.Generator,
-              record: list[Tensor] | None = None, update_noise: float = 0.0) -> Tensor:
+              spec: NCASpec, steps: int, generator: RandomSource,
+              record: list[Tensor] | None = None, update_noise: float = 0.0, layout: str = "auto") -> Tensor:
     """Run ``steps`` NCA steps with the input cells clamped to ``values``.
 
     With the post-process, the first ``steps - 1`` steps apply f to channels 0..C-2 and the last
     step recomputes the output channel; without it, f writes all C channels on every step.
+
+    The clamp ``x * keep + write`` is applied once: afterwards the update mask is zero on the
+    clamped entries, so they keep their value, which is what clamping before every step gives
+    (bit for bit). The fire masks of all steps are drawn in one call, the same numbers in the
+    same order as one draw per step (:func:`ncactl.seeding.uniform_steps`). With ``record`` or
+    ``update_noise`` the steps run one by one as written in docs/method.md: a recorded lattice shows
+    the input cells as updated before the next clamp, and the noise draws interleave with the masks.
 
     Args:
         x: [B, P, C, H, W] lattices; values: [B, P, K] input scalars; positions: long [K] or
@@ -320,35 +436,57 @@ def run_steps(params: Params, x: Tensor, values: Tensor, positions: Tensor, slot
         record: if given, the lattice after every step is appended ([B, P, C, H, W] each).
         update_noise: amplitude of U(-a, a) noise added to every update before the fire mask
             (Variengien's noisy update, a robustness condition).
+        layout: "auto" (0.2.0's numbers) or "cells" (batch-independent numbers; see above).
     Returns:
         the lattices after the steps, [B, P, C, H, W].
     """
     b, p, c, h, w = x.shape
-    if b >= 32:
-        # Store lattices as [B, H, W, P, C] in memory: the [B, P*C, H, W] views the convolutions
-        # see are then channels_last, which oneDNN runs 1.2-1.5x faster (benchmarks/nca_step.py);
-        # below 32 lattices per-op overhead dominates and the layout costs more than it gains.
-        x = x.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
-    keep, write = clamp_inputs(x, input_vectors(params, values, spec, slots), positions)
+    if layout not in ("auto", "cells"):
+        raise ValueError(f"layout must be 'auto' or 'cells', got {layout!r}")
+    if layout == "cells" or b >= CELLS_LAST_FROM:
+        x = cells_last(x)
+    keep, write = clamp_inputs(x, input_vectors(params, values, spec, slots, layout == "cells"), positions)
 
     def clamp(lattice: Tensor) -> Tensor:
         return (lattice.reshape(b, p, c, h * w) * keep + write).reshape(b, p, c, h, w)
 
     f_steps = steps - 1 if spec.post_process else steps
-    for _ in range(f_steps):
+    grad = cells.needs_grad(x, values, *params.values())
+    if not grad and _is_cells_last(x):
+        f = inference_delta(_f_params(params, spec), spec, x.shape)
+    else:
+        # Under autograd the zero row is appended per step, so each step's gradient reaches the
+        # update layer on its own and the steps' gradients are summed in 0.2.0's order.
+        def f(lattice: Tensor) -> Tensor:
+            return update_delta(_f_params(params, spec), lattice, spec)
+    if record is None and not update_noise:
         x = clamp(x)
-        delta = update_delta(params, x, spec)
+        # keep [B, 1, C, H*W] is 0 on the clamped entries. With the post-process the output
+        # channel's update is zero, so the mask can be per cell; without it the last step's
+        # update reaches the input cells too, as the unclamped result of 0.2.0's last step did.
+        held = keep[:, :, :1] if spec.post_process else keep
+        # drawn on the CPU (the generator's device) and moved: the same streams on every device
+        fire = uniform_steps(f_steps, (b, p, 1, h * w), generator).to(x.device) < spec.fire_rate  # [T, B, P, 1, H*W]
+        masks = fire * held
+        if not spec.post_process:
+            masks[-1] = fire[-1]
+        for mask in masks.view(f_steps, b, p, -1, h, w):
+            delta = f(x)
+            x = torch.addcmul(x, delta, mask) if grad else x.addcmul_(delta, mask)
+    else:
+        for _ in range(f_steps):
+            x = clamp(x)
+            delta = f(x)
+            if update_noise:
+                delta = delta + update_noise * (uniform(delta.shape, generator).to(x.device) * 2 - 1)
+            fire = uniform((b, p, 1, h, w), generator).to(x.device) < spec.fire_rate
+            x = torch.addcmul(x, delta, fire.to(x.dtype))
+            if record is not None:
+                record.append(x)
         if spec.post_process:
-            delta = torch.cat([delta, torch.zeros(b, p, 1, h, w, dtype=x.dtype)], dim=2)
-        if update_noise:
-            delta = delta + update_noise * (uniform(delta.shape, generator) * 2 - 1)
-        fire = uniform((b, p, 1, h, w), generator) < spec.fire_rate
-        x = x + delta * fire
-        if record is not None:
-            record.append(x)
+            x = clamp(x)
     if spec.post_process:
-        x = clamp(x)
-        x = torch.cat([x[:, :, :-1], post_process(params, x)], dim=2)
+        x = torch.cat([x[:, :, :-1], post_process(params, x, rows=layout == "cells" and not grad)], dim=2)
         if record is not None:
             record.append(x)
     return x
@@ -359,15 +497,16 @@ def read_outputs(x: Tensor, outputs: Tensor) -> Tensor:
     return x[:, :, -1, outputs[:, 0], outputs[:, 1]]
 
 
-def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
-                 generator: torch.Generator, update_noise: float = 0.0) -> tuple[Tensor, Tensor]:
+def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA, generator: RandomSource,
+                 update_noise: float = 0.0, layout: str = "auto") -> tuple[Tensor, Tensor]:
     """One environment step of the controller: clamp the observation, run N steps, read Q.
 
     Args:
-        x: [B, P, C, H, W]; obs: [B, P, n_obs] scaled observations.
+        x: [B, P, C, H, W]; obs: [B, P, n_obs] scaled observations; layout: as in :func:`run_steps`.
     Returns:
         (lattices [B, P, C, H, W], Q-values / action scores [B, P, n_actions]).
     """
+    obs = obs.to(x.device)
     if nca.spec.network == "mlp":
         return x, mlp_q_values(params, obs)
     repeat = nca.spec.input_repeat
@@ -375,7 +514,7 @@ def run_env_step(params: Params, x: Tensor, obs: Tensor, nca: NCA,
     slots = torch.arange(nca.n_obs).repeat(repeat)
     positions = flat_index(nca.input_cells, nca.spec.width)
     x = run_steps(params, x, values, positions, slots, nca.spec, nca.spec.steps, generator,
-                  update_noise=update_noise)
+                  update_noise=update_noise, layout=layout)
     return x, q_values(read_outputs(x, nca.output_cells), nca.spec)
 
 
@@ -423,13 +562,15 @@ class LatticePool:
 
     ``sample`` draws a batch and swaps ``fresh`` of it for fresh random lattices; ``put_back``
     writes the evolved lattices back, replacing every non-finite one by a fresh lattice and
-    counting it in ``nonfinite_replaced``.
+    counting it in ``nonfinite_replaced``. The lattices live on ``device``; every random draw is
+    made on the CPU (the generator's), so a pool holds the same lattices on every device.
     """
 
-    def __init__(self, size: int, spec: NCASpec, generator: torch.Generator):
+    def __init__(self, size: int, spec: NCASpec, generator: torch.Generator, device: str | torch.device = "cpu"):
         self.spec = spec
         self.generator = generator
-        self.lattices = random_lattices(size, spec, generator)
+        self.device = torch.device(device)
+        self.lattices = random_lattices(size, spec, generator).to(self.device)
         self.nonfinite_replaced = 0
 
     def __len__(self) -> int:
@@ -439,19 +580,19 @@ class LatticePool:
         """Return (indices long [batch], lattices [batch, C, H, W]), ``fresh`` of them new."""
         if batch > len(self):
             raise ValueError(f"cannot sample {batch} lattices from a pool of {len(self)}")
-        index = torch.randperm(len(self), generator=self.generator)[:batch]
+        index = torch.randperm(len(self), generator=self.generator)[:batch].to(self.device)
         lattices = self.lattices[index].clone()
         if fresh:
-            lattices[:fresh] = random_lattices(fresh, self.spec, self.generator)
+            lattices[:fresh] = random_lattices(fresh, self.spec, self.generator).to(self.device)
         return index, lattices
 
     def put_back(self, index: Tensor, lattices: Tensor) -> int:
         """Write lattices [batch, C, H, W] back; return how many non-finite ones were replaced."""
-        lattices = lattices.detach().clone()
+        lattices = lattices.detach().to(self.device, copy=True)
         bad = ~torch.isfinite(lattices).flatten(1).all(dim=1)
         n_bad = int(bad.sum())
         if n_bad:
-            lattices[bad] = random_lattices(n_bad, self.spec, self.generator)
+            lattices[bad] = random_lattices(n_bad, self.spec, self.generator).to(self.device)
             self.nonfinite_replaced += n_bad
-        self.lattices[index] = lattices
+        self.lattices[index.to(self.device)] = lattices
         return n_bad
