@@ -170,7 +170,9 @@ scales:
     seeds: 2
     env: {max_steps: 100}
     nca: {steps: 6, perception_width: 16, hidden_width: 16, channels: 8, pre_process_width: 8}
-    pretrain: {steps: 10, batch: 8, pool_size: 32, fresh_per_batch: 2, corr_steps: 8, corr_warmup: 4, input_period: 4, xi_every: 5}
+    # 10 pre-training steps cannot pass the success test: a smoke run is ungated, so it shows every stage
+    pretrain: {steps: 10, batch: 8, pool_size: 32, fresh_per_batch: 2, corr_steps: 8, corr_warmup: 4, input_period: 4, xi_every: 5,
+               gate_methods: []}
     ddqn: {steps: 20, batch: 8, lattice_pool: 32, early_memory: 40, memory: 200, eps_steps: 10, validate_every: 10, validate_episodes: 2}
     es: {generations: 3, mu: 4, episodes: 1}
     per_env:
