@@ -165,6 +165,11 @@ class PretrainSpec(Spec):
         return self
 
 
+READOUT_FIELDS = ("q_scale", "q_readout", "advantage_scale")
+"""NCASpec fields of how Q is read from the output cells: control training uses them, pre-training
+never does, so the pre-training cache key leaves them out."""
+
+
 GATE_FIELDS = ("xi_max_fraction", "success_min_decay", "success_min_variance", "success_min_reach",
                "gate_methods", "attempts")
 """PretrainSpec fields of the success test and the gating: they never change pre-trained weights,

@@ -41,7 +41,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ncactl.specs import GATE_FIELDS, RunSpec, spec_hash
+from ncactl.specs import GATE_FIELDS, READOUT_FIELDS, RunSpec, spec_hash
 
 CODE_VERSION = "0.3.0"
 """Bumped whenever a change alters results; part of every run id (not the git commit, so
@@ -118,10 +118,6 @@ def training_key(spec: RunSpec, seed: int) -> str:
     and Table III "standard" are one training (the seed streams never see the names)."""
     payload = spec.hash_payload(exclude={"experiment", "variant", "seeds"})
     return spec_hash(_with_gate({"spec": payload, "seed": seed, "code": CODE_VERSION}, spec))
-
-
-# how Q is read from the output cells: control training uses them, pre-training never does
-READOUT_FIELDS = ("q_scale", "q_readout", "advantage_scale")
 
 
 def pretrain_key(spec: RunSpec, seed: int) -> str:
