@@ -12,6 +12,7 @@ One loop, read top to bottom. Per optimisation step:
    the same configurations ``L_i`` that evaluated ``s`` (docs/method.md; option ``next_lattice:
    after`` starts s' from the lattice after processing s instead, the Bellman backup of a
    recurrent controller whose memory is the lattice).
+   Q* is optionally clamped to the reward's value range (``target_clip``).
    The loss is the MSE (or Huber, ``td_loss``) summed over the N lattices, plus the bound
    penalty; gradients norm-clipped (or normalised per tensor, ``grad_norm``); AdamW; Polyak
    averaging (tau) of the target network after every step;
@@ -172,6 +173,8 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
     start = x if d.next_lattice == "same" else after_s
     q_star = td_targets(policy, target, start.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
                         reward, done, d.gamma, n, fire)
+    if d.target_clip is not None:
+        q_star = q_star.clamp(*d.target_clip)
     td_loss = td_error_loss(q_taken, q_star, d.td_loss)
     loss = td_loss + bound_penalty(after_s, spec.nca)
     if not torch.isfinite(loss):

@@ -206,6 +206,11 @@ class DDQNSpec(Spec):
         description="the reward learning sees (ours; validation always scores the environment's): env = the "
                     "environment's (CODE_VERSION 0.2.0); failure = -1 on a terminating step and 0 otherwise, "
                     "CartPole's survival task with Q = 0 for a state that never fails (CartPole-v1 only)")
+    target_clip: tuple[float, float] | None = Field(
+        None, json_schema_extra=ADDED,
+        description="(low, high): clamp every TD target Q* to the value range the reward allows (ours; none: "
+                    "unclamped, CODE_VERSION 0.3.0). Under reward failure Q lies in [-1, 0], and bootstrapping "
+                    "alone let the mean Q drift to +0.4..0.9 (docs/training-loop.md)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
@@ -226,6 +231,8 @@ class DDQNSpec(Spec):
             raise ValueError("batch * lattices must not exceed lattice_pool")
         if self.fresh_lattices > self.batch * self.lattices:
             raise ValueError("fresh_lattices must not exceed batch * lattices")
+        if self.target_clip is not None and not self.target_clip[0] < self.target_clip[1]:
+            raise ValueError("target_clip must be (low, high) with low < high")
         return self
 
 

@@ -291,3 +291,28 @@ def test_td_error_loss_mse_and_huber_by_hand():
     assert float(td_error_loss(q_taken, q_star, "mse")) == pytest.approx(float(mse))
     assert float(td_error_loss(q_taken, q_star, "huber")) == pytest.approx(float(huber))
     assert float(huber) < float(mse)
+
+
+@pytest.mark.parametrize("clip", [None, (-1.0, 0.0)])
+def test_target_clip_clamps_every_td_target_into_its_range(make_spec, monkeypatch, clip):
+    """Targets from td_targets outside [-1, 0] reach the loss clamped with ``target_clip``, as they are without."""
+    spec = make_spec({"ddqn": {"steps": 3, "target_clip": clip}})
+    raw = torch.linspace(-3.0, 3.0, spec.ddqn.batch)
+    seen = []
+
+    def targets(*args):
+        return raw.clone()
+
+    real_loss = ddqn.td_error_loss
+
+    def loss(q_taken, q_star, kind):
+        seen.append(q_star.clone())
+        return real_loss(q_taken, q_star, kind)
+
+    monkeypatch.setattr(ddqn, "td_targets", targets)
+    monkeypatch.setattr(ddqn, "td_error_loss", loss)
+    train_ddqn(spec, 0, fresh_state(spec))
+    assert len(seen) == 3
+    expected = raw if clip is None else raw.clamp(*clip)
+    for q_star in seen:
+        assert torch.equal(q_star, expected)
