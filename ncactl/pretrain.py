@@ -12,6 +12,8 @@ All three share the lattice pool and the bound penalty and run N NCA steps per t
   is not trained in this stage. Option (ours, ``explicit_task_weight`` > 0): the implicit loss,
   run on from the recorded lattices, is added with that weight and the post-process is trained,
   because ``1/xi`` alone teaches the NCA to shut its inputs out (``ncactl criticality reach``).
+- ``explicit-target`` (ours): as ``explicit``, with the loss ``(log xi - log xi*)^2`` toward
+  ``xi* = xi_target_fraction x min(H, W)`` in place of ``1/xi``.
 
 Every method logs its loss per step and the correlation length xi of the current NCA every
 ``xi_every`` steps, measured by one fixed protocol (:func:`measure_xi`) so the methods compare.
@@ -20,6 +22,7 @@ Whether a pre-training succeeded is judged on its weights afterwards (:mod:`ncac
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -117,8 +120,11 @@ def measure_xi(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices
     return xi_of(xi_record(params, nca, spec, seed, lattices), spec)
 
 
-def explicit_loss(frames: Tensor, spec: PretrainSpec) -> Tensor:
-    """``1/xi`` of the recorded frames [T, B*(C-1), H, W] (0-dim).
+def explicit_loss(frames: Tensor, spec: PretrainSpec, xi_target: float | None = None) -> Tensor:
+    """``1/xi`` of the recorded frames [T, B*(C-1), H, W] (0-dim), or ``(log xi - log xi_target)^2``.
+
+    ``xi_target`` (method ``explicit-target``, ours) pulls xi to a finite length inside the lattice
+    from both sides; ``1/xi`` only ever rewards a longer xi, up to a flat C(r) at the fit's cap.
 
     While no point of C(r) lies above the fit's floor (a fresh NCA is the identity, so only the
     clamped input cells move), ``1/xi`` is flat with zero gradient. The loss then falls back to
@@ -134,9 +140,9 @@ def explicit_loss(frames: Tensor, spec: PretrainSpec) -> Tensor:
     r, c = criticality.correlation_profile(frames, remove_spatial_mean=spec.remove_spatial_mean)
     kappa = criticality.fit_inverse_correlation_length(r, c, fit_max=spec.fit_max, floor=spec.xi_floor,
                                                        anchored=spec.explicit_fit == "anchored")
-    if c[1].detach() > spec.xi_floor:
-        return kappa
-    return kappa.detach() + 1.0 - c[1]
+    if c[1].detach() <= spec.xi_floor:
+        return kappa.detach() + 1.0 - c[1]
+    return kappa if xi_target is None else (torch.log(kappa) + math.log(xi_target)).square()
 
 
 def mean_target_loss(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, positions: Tensor,
@@ -165,9 +171,10 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
     pool = LatticePool(p.pool_size, nspec, torch_generator(seed, "lattice"), device)
     inputs, fire = torch_generator(seed, "inputs"), torch_generator(seed, "fire")
     trained = [param for name, param in nca.params.items()
-               if not (p.method == "explicit" and p.explicit_task_weight == 0 and name in POST_PROCESS_PARAMS)]
+               if not (p.explicit and p.explicit_task_weight == 0 and name in POST_PROCESS_PARAMS)]
     optimiser = torch.optim.Adam(trained, lr=p.lr)
     fixed_positions = flat_index(nca.input_cells, nspec.width)
+    xi_target = p.xi_target_fraction * min(nspec.height, nspec.width) if p.method == "explicit-target" else None
     xi = measure_xi(nca.stacked(), nca, p, seed)
     log(0, {records.PRETRAIN_XI: xi})
     task_losses: list[float] = []
@@ -175,9 +182,9 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
         index, lattices = pool.sample(p.batch, p.fresh_per_batch)
         x = lattices.unsqueeze(1)
         params = nca.stacked()
-        if p.method == "explicit":
+        if p.explicit:
             x, frames = driven_rollout(params, nca, x, p, inputs, fire)
-            task = explicit_loss(frames, p)
+            task = explicit_loss(frames, p, xi_target)
             penalty = bound_penalty(frames, nspec)
             if p.explicit_task_weight > 0:
                 positions = random_positions(p.batch, fixed_positions.numel(), nca, inputs)

@@ -104,8 +104,9 @@ class NCASpec(Spec):
 
 
 class PretrainSpec(Spec):
-    method: Literal["none", "standard", "implicit", "explicit"] = Field(
-        "implicit", description="docs/method.md section 3; none: no pre-training (a fresh network, e.g. the mlp control)")
+    method: Literal["none", "standard", "implicit", "explicit", "explicit-target"] = Field(
+        "implicit", description="docs/method.md section 3; none: no pre-training (a fresh network, e.g. the mlp control); "
+                                "explicit-target (ours): explicit's driven record, its xi pulled to xi_target_fraction x L")
     steps: int = Field(1000, ge=0, description="pre-training optimisation steps")
     batch: int = Field(32, ge=1, description="lattices per step")
     pool_size: int = Field(256, ge=1, description="lattice pool size P")
@@ -124,6 +125,10 @@ class PretrainSpec(Spec):
         0.0, ge=0.0, json_schema_extra=ADDED,
         description="explicit: weight of the implicit mean-of-inputs MSE added to 1/xi (ours; 0: the thesis's loss). "
                     "> 0 also trains the post-process: maximising xi alone shuts the inputs out (reach R^2 0.019)")
+    xi_target_fraction: float = Field(
+        0.35, gt=0.0, le=1.0, json_schema_extra=ADDED,
+        description="explicit-target: the correlation length the loss (log xi - log xi*)^2 aims at, as a fraction of "
+                    "min(H, W) (ours; inside the success test's window, where 1/xi drives xi to the fit's cap)")
     xi_floor: float = Field(0.01, gt=0.0, lt=1.0, description="C(r) below this is noise and left out of the fit")
     xi_every: int = Field(25, ge=1, description="log xi every this many steps (xi needs its own rollout)")
     xi_success: float = Field(1.5, gt=0.0, description="success test: the final xi must exceed this (the xi floor)")
@@ -141,13 +146,18 @@ class PretrainSpec(Spec):
         0.5, le=1.0, json_schema_extra=ADDED,
         description="success test: the input reach R^2 (median over output features, ncactl.reach) must exceed "
                     "this (outputs blind to the observation fail)")
-    gate_methods: tuple[Literal["standard", "implicit", "explicit"], ...] = Field(
-        ("explicit",), json_schema_extra=ADDED,
+    gate_methods: tuple[Literal["standard", "implicit", "explicit", "explicit-target"], ...] = Field(
+        ("explicit", "explicit-target"), json_schema_extra=ADDED,
         description="methods whose runs are success-gated: up to `attempts` pre-trainings, control training "
                     "from the first that passes, failed run when none does; other methods run one attempt, ungated")
     attempts: int = Field(
         3, ge=1, json_schema_extra=ADDED,
         description="success gating: pre-training attempts M per seed of a gated method (sub-seeds from the run seed)")
+
+    @property
+    def explicit(self) -> bool:
+        """Whether the method trains on the driven record's correlation (explicit or explicit-target)."""
+        return self.method in ("explicit", "explicit-target")
 
     @property
     def gated(self) -> bool:
@@ -160,8 +170,8 @@ class PretrainSpec(Spec):
             raise ValueError("fresh_per_batch must not exceed batch")
         if self.batch > self.pool_size:
             raise ValueError("batch must not exceed pool_size")
-        if self.explicit_task_weight > 0 and self.method != "explicit":
-            raise ValueError("explicit_task_weight applies to method explicit only")
+        if self.explicit_task_weight > 0 and not self.explicit:
+            raise ValueError("explicit_task_weight applies to the explicit methods only")
         return self
 
 

@@ -169,3 +169,47 @@ def test_diverging_pretraining_raises(make_spec, method):
     spec = make_spec({"pretrain": {"method": method, "lr": 1e30, "steps": 4}})
     with pytest.raises(records.TrainingDiverged):
         pretrain(spec, 0)
+
+
+def correlated_frames(seed: int = 0) -> torch.Tensor:
+    """Smoothed noise with a correlation length of a few cells: [T=16, 6 channels, 8, 8]."""
+    noise = torch.randn(16 * 6, 1, 8, 8, generator=torch.Generator().manual_seed(seed))
+    kernel = torch.ones(1, 1, 3, 3) / 9.0
+    smooth = torch.nn.functional.conv2d(torch.nn.functional.pad(noise, (1, 1, 1, 1), mode="circular"), kernel)
+    return smooth.view(16, 6, 8, 8)
+
+
+def test_explicit_target_loss_is_the_squared_log_ratio_of_xi_to_its_target(make_spec):
+    from ncactl.pretrain import explicit_loss
+
+    p = make_spec({"pretrain": {"method": "explicit-target"}}).pretrain
+    frames = correlated_frames().requires_grad_(True)
+    kappa = explicit_loss(frames, p)  # 1/xi, the thesis's loss
+    xi = 1.0 / float(kappa)
+    assert 0.5 < xi < 8.0
+    assert float(explicit_loss(frames, p, xi_target=xi)) == pytest.approx(0.0, abs=1e-10)
+    at_twice = explicit_loss(frames, p, xi_target=2.0 * xi)
+    assert float(at_twice) == pytest.approx(float(torch.log(torch.tensor(2.0))) ** 2, rel=1e-5)
+    # below its target the loss falls as xi grows, as 1/xi does; above it, the sign turns
+    (grad_below,) = torch.autograd.grad(at_twice, frames)
+    (grad_inverse,) = torch.autograd.grad(explicit_loss(frames, p), frames)
+    (grad_above,) = torch.autograd.grad(explicit_loss(frames, p, xi_target=0.5 * xi), frames)
+    assert float((grad_below * grad_inverse).sum()) > 0
+    assert float((grad_above * grad_inverse).sum()) < 0
+
+
+def test_explicit_target_pretraining_freezes_the_post_process_and_aims_at_its_fraction(make_spec, monkeypatch):
+    spec = make_spec({"pretrain": {"method": "explicit-target", "xi_target_fraction": 0.25}})
+    targets = []
+    real = pretrain_module.explicit_loss
+
+    def spy(frames, p, xi_target=None):
+        targets.append(xi_target)
+        return real(frames, p, xi_target)
+
+    monkeypatch.setattr(pretrain_module, "explicit_loss", spy)
+    fresh = build_nca(spec, 0).params
+    result, _ = logged(spec)
+    assert targets and set(targets) == {0.25 * min(spec.nca.height, spec.nca.width)}
+    for name in POST_PROCESS_PARAMS:
+        assert torch.equal(result.state[name], fresh[name]), name

@@ -294,7 +294,7 @@ def test_an_added_field_at_its_default_leaves_every_content_hash_as_before_it_ex
     assert weighted.hash_payload()["pretrain"]["explicit_task_weight"] == 5.0
     for key in (run_id, training_key, pretrain_key):
         assert key(weighted, 0) != key(spec, 0), key.__name__
-    with pytest.raises(ValidationError, match="explicit only"):
+    with pytest.raises(ValidationError, match="explicit methods only"):
         RunSpec.model_validate({"pretrain": {"method": "implicit", "explicit_task_weight": 1.0}})
 
 
