@@ -30,11 +30,7 @@ __all__ = [
     "ISING_TC",
     "correlation_profile",
     "correlation_length",
-    "inverse_correlation_length",
     "fit_inverse_correlation_length",
-    "ising_metropolis",
-    "ising_scan",
-    "ising_profiles",
     "ising_study",
 ]
 
@@ -223,7 +219,7 @@ def _fit(
     detach_weights: bool,
     anchored: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Batched weighted log-linear fit; see ``inverse_correlation_length`` for the rules.
+    """Batched weighted log-linear fit; see ``correlation_length`` for the rules.
 
     ``anchored`` fits ``log C(r) = -r / xi`` (the line through ``C(0) = 1``, no amplitude)
     instead of ``log A - r / xi``, unweighted, on every r of the window with ``log(floor + C^+)``.
@@ -291,7 +287,7 @@ def fit_inverse_correlation_length(
     detach_weights: bool = True,
     anchored: bool = False,
 ) -> torch.Tensor:
-    """``1 / xi`` of given profiles, by the fit of ``inverse_correlation_length``.
+    """``1 / xi`` of given profiles, by the fit of ``correlation_length``.
 
     ``anchored=True`` fits ``log C(r) = -r / xi`` through ``C(0) = 1`` (no free amplitude),
     unweighted, on every r of the window with ``log(floor + max(C, 0))``: a loss that explicit
@@ -306,7 +302,7 @@ def fit_inverse_correlation_length(
         c: float tensor [..., R] (any leading batch dims, e.g. one profile per replica).
         fit_min, fit_max: fit range in r; ``fit_max`` defaults to ``r.max() / 2`` (L/4 for a
             profile that runs to L/2).
-        floor, max_xi, detach_weights: see ``inverse_correlation_length``.
+        floor, max_xi, detach_weights: see ``correlation_length``.
 
     Returns:
         float tensor [...]: ``1/xi``, finite, at least ``1/max_xi``.
@@ -315,67 +311,6 @@ def fit_inverse_correlation_length(
     fit_max = float(r.max()) / 2.0 if fit_max is None else float(fit_max)
     kappa, _ = _fit(r, c, fit_min=float(fit_min), fit_max=fit_max, floor=floor, max_xi=max_xi,
                     detach_weights=detach_weights, anchored=anchored)
-    return kappa
-
-
-def _fit_record(
-    x: torch.Tensor,
-    *,
-    fit_min: float,
-    fit_max: float | None,
-    floor: float,
-    max_xi: float,
-    detach_weights: bool,
-    profile_kwargs: dict,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    _check_fit_args(floor, max_xi)
-    r, c = correlation_profile(x, **profile_kwargs)
-    fit_max = min(x.shape[-2:]) / 4.0 if fit_max is None else float(fit_max)
-    return _fit(r, c, fit_min=float(fit_min), fit_max=fit_max, floor=floor, max_xi=max_xi,
-                detach_weights=detach_weights)
-
-
-def inverse_correlation_length(
-    x: torch.Tensor,
-    *,
-    fit_min: float = 1.0,
-    fit_max: float | None = None,
-    floor: float = 0.01,
-    max_xi: float = _DEFAULT_MAX_XI,
-    detach_weights: bool = True,
-    **profile_kwargs,
-) -> torch.Tensor:
-    """``1 / xi`` of a lattice record (the explicit-criticality loss), differentiable w.r.t. ``x``.
-
-    ``C(r)`` from ``correlation_profile(x, **profile_kwargs)`` (channels averaged before the fit,
-    never xi averaged), then a weighted log-linear least-squares fit of
-    ``log C(r) = log A - r / xi`` over ``fit_min <= r <= fit_max`` (default ``min(H, W) / 4``)
-    on the points where ``C(r) > floor``, with weights ``C(r)^2`` (the inverse variance of
-    ``log C`` by the delta method). Closed form, no iteration.
-
-    With ``detach_weights=True`` (default, docs/criticality.md) the gradient holds the weights fixed
-    at their current values: it is the exact gradient of the fit with frozen weights, not of the
-    returned value itself (which also moves through the weights); the two differ by a few per
-    cent. ``detach_weights=False`` gives the exact gradient.
-
-    Edge cases, all finite and NaN-free in value and gradient:
-    - one usable point r1: the line through ``C(0) = 1``, i.e. ``-log C(r1) / r1``;
-    - no usable point (uncorrelated beyond ``fit_min``, dead or all-dead input):
-      ``log(1 / floor) / max(fit_min, 1)``, the fastest decay the window resolves, with zero
-      gradient;
-    - a flat or rising profile (e.g. a lattice oscillating as a whole): clamped at
-      ``1 / max_xi``, zero gradient there.
-
-    Args:
-        x: float tensor [T, C, H, W].
-        **profile_kwargs: passed to ``correlation_profile`` (normalisation, remove_spatial_mean,
-            max_r, eps).
-
-    Returns:
-        0-dim float tensor.
-    """
-    kappa, _ = _fit_record(x, fit_min=fit_min, fit_max=fit_max, floor=floor, max_xi=max_xi,
-                           detach_weights=detach_weights, profile_kwargs=profile_kwargs)
     return kappa
 
 
@@ -396,22 +331,39 @@ def correlation_length(
 ) -> torch.Tensor:
     """Correlation length xi of a lattice record (thesis estimator), differentiable w.r.t. ``x``.
 
-    ``xi = 1 / inverse_correlation_length(...)`` with the same fit, in ``(0, max_xi]``, except
-    that a record with no usable fit point (``C(fit_min) <= floor``: no correlation the window
-    can see, a dead or an all-dead input) gives ``xi = 0`` with zero gradient.
+    ``C(r)`` from ``correlation_profile(x, **profile_kwargs)`` (channels averaged before the fit,
+    never xi averaged), then a weighted log-linear least-squares fit of
+    ``log C(r) = log A - r / xi`` over ``fit_min <= r <= fit_max`` (default ``min(H, W) / 4``)
+    on the points where ``C(r) > floor``, with weights ``C(r)^2`` (the inverse variance of
+    ``log C`` by the delta method). Closed form, no iteration. The same fit gives ``1 / xi``
+    (the explicit-criticality loss) through :func:`fit_inverse_correlation_length`.
+
+    With ``detach_weights=True`` (default, docs/criticality.md) the gradient holds the weights fixed
+    at their current values: it is the exact gradient of the fit with frozen weights, not of the
+    returned value itself (which also moves through the weights); the two differ by a few per
+    cent. ``detach_weights=False`` gives the exact gradient.
+
+    Edge cases, all finite and NaN-free in value and gradient:
+    - one usable point r1: the line through ``C(0) = 1``, i.e. ``xi = -r1 / log C(r1)``;
+    - no usable point (``C(fit_min) <= floor``: uncorrelated beyond ``fit_min``, dead or all-dead
+      input): ``xi = 0`` with zero gradient (``1 / xi`` is then ``log(1 / floor) / max(fit_min, 1)``,
+      the fastest decay the window resolves);
+    - a flat or rising profile (e.g. a lattice oscillating as a whole): clamped at ``max_xi``,
+      zero gradient there.
 
     Args:
         x: float tensor [T, C, H, W].
-        fit_min, fit_max, floor, max_xi, detach_weights: see ``inverse_correlation_length``.
         **profile_kwargs: passed to ``correlation_profile`` (normalisation, remove_spatial_mean,
             max_r, eps).
 
     Returns:
-        0-dim float tensor.
+        0-dim float tensor in ``[0, max_xi]``.
     """
-    kappa, has_points = _fit_record(x, fit_min=fit_min, fit_max=fit_max, floor=floor,
-                                    max_xi=max_xi, detach_weights=detach_weights,
-                                    profile_kwargs=profile_kwargs)
+    _check_fit_args(floor, max_xi)
+    r, c = correlation_profile(x, **profile_kwargs)
+    fit_max = min(x.shape[-2:]) / 4.0 if fit_max is None else float(fit_max)
+    kappa, has_points = _fit(r, c, fit_min=float(fit_min), fit_max=fit_max, floor=floor, max_xi=max_xi,
+                             detach_weights=detach_weights)
     return _xi_from_fit(kappa, has_points)
 
 
@@ -428,19 +380,6 @@ def _checkerboard(size: int, device: torch.device) -> tuple[torch.Tensor, torch.
 
 def _neighbour_sum(spins: torch.Tensor) -> torch.Tensor:
     return (spins.roll(1, -1) + spins.roll(-1, -1) + spins.roll(1, -2) + spins.roll(-1, -2))
-
-
-def _temperatures_tensor(
-    temperature: float | Sequence[float] | torch.Tensor, replicas: int, device: torch.device
-) -> torch.Tensor:
-    temps = torch.as_tensor(temperature, dtype=torch.float64, device=device).flatten()
-    if temps.numel() == 1:
-        temps = temps.expand(replicas)
-    if temps.numel() != replicas:
-        raise ValueError(f"{temps.numel()} temperatures for {replicas} replicas")
-    if not bool((temps > 0).all()):
-        raise ValueError("temperatures must be positive")
-    return temps
 
 
 def _initial_spins(
@@ -468,7 +407,19 @@ def _simulate(
     hot_start: bool | None,
     progress: Callable[[int], None] | None = None,
 ) -> torch.Tensor:
-    """Checkerboard Metropolis; returns the int8 record [record_sweeps, replicas, L, L]."""
+    """Vectorised 2D Ising model (J = 1, periodic L x L), checkerboard Metropolis.
+
+    All replicas advance together, replica k at ``temps[k]``. One sweep updates the even, then
+    the odd sublattice; one frame is recorded after every sweep of the recording phase. Runs on
+    ``temps.device``; ``generator`` is the only source of randomness.
+
+    Args:
+        size: lattice side L (even); temps: float64 [replicas], positive.
+        hot_start: see :func:`ising_study`.
+        progress: called with 1 after every sweep.
+    Returns:
+        int8 record [record_sweeps, replicas, L, L] of +-1 spins.
+    """
     device = temps.device
     spins = _initial_spins(temps, size, hot_start, generator).to(torch.float32)
     # exp(-dE / T) for dE = 2 s h, with s h in {-4, -2, 0, 2, 4}: index (s h + 4) / 2.
@@ -490,45 +441,6 @@ def _simulate(
         if progress is not None:
             progress(1)
     return record
-
-
-def ising_metropolis(
-    L: int,
-    temperature: float | Sequence[float] | torch.Tensor,
-    *,
-    replicas: int,
-    equilibration_sweeps: int,
-    record_sweeps: int,
-    generator: torch.Generator,
-    hot_start: bool | None = None,
-) -> torch.Tensor:
-    """Vectorised 2D Ising model (J = 1, periodic L x L), checkerboard Metropolis.
-
-    All replicas advance together; each has its own temperature when ``temperature`` is a
-    sequence of length ``replicas``. One sweep updates the even, then the odd sublattice. One
-    frame is recorded after every sweep of the recording phase. Runs on ``generator.device``.
-
-    Args:
-        L: lattice side.
-        temperature: scalar, or one temperature per replica [replicas].
-        replicas: number of independent chains.
-        equilibration_sweeps: sweeps discarded before recording.
-        record_sweeps: sweeps recorded (one frame each).
-        generator: the only source of randomness.
-        hot_start: True: random spins; False: all +1; None (default): cold below ``ISING_TC``,
-            hot above, per replica (docs/criticality.md: the protocol that equilibrates fastest).
-
-    Returns:
-        float32 tensor [record_sweeps, replicas, L, L] of +-1 spins.
-    """
-    if L < 2 or L % 2:
-        raise ValueError(f"the checkerboard update needs an even L >= 2, got {L}")
-    if replicas < 1 or equilibration_sweeps < 0 or record_sweeps < 1:
-        raise ValueError("need replicas >= 1, equilibration_sweeps >= 0, record_sweeps >= 1")
-    temps = _temperatures_tensor(temperature, replicas, generator.device)
-    record = _simulate(L, temps, equilibration_sweeps=equilibration_sweeps,
-                       record_sweeps=record_sweeps, generator=generator, hot_start=hot_start)
-    return record.to(torch.float32)
 
 
 def _replica_profiles(
@@ -562,7 +474,7 @@ def ising_study(
     progress: ProgressCallback | None = None,
     device: str | torch.device = "cpu",
 ) -> tuple[list[dict], list[dict]]:
-    """One simulation for both Ising outputs: ``(ising_scan rows, ising_profiles rows)``.
+    """The 2D Ising scan: xi per (temperature, replica) and C(r) per temperature (Figs. 1-2 data).
 
     Every (temperature, replica) pair is one chain of one batched simulation (chunked only when
     the record would exceed a few hundred MB). Each replica's record is scored as a channel-less
@@ -575,7 +487,8 @@ def ising_study(
         replicas: independent chains per temperature.
         equilibration_sweeps, record_sweeps: protocol (docs/criticality.md: 1000 + 1000 at L = 16).
         seed: seeds the one ``torch.Generator`` of the run.
-        hot_start: see ``ising_metropolis``.
+        hot_start: True: random spins; False: all +1; None (default): cold below ``ISING_TC``,
+            hot above, per replica (docs/criticality.md: the protocol that equilibrates fastest).
         fit_min, fit_max, floor, normalisation: estimator options (defaults: the thesis's).
         progress: called as ``progress(sweeps_done, sweeps_total)`` (sweeps over all chunks).
         device: where to simulate.
@@ -635,47 +548,3 @@ def ising_study(
             profile_rows.append({"L": int(L), "temperature": temperature, "r": dist,
                                  "c": value})
     return scan_rows, profile_rows
-
-
-def ising_scan(
-    L: int,
-    temperatures: Sequence[float],
-    *,
-    replicas: int = 8,
-    equilibration_sweeps: int = 1000,
-    record_sweeps: int = 1000,
-    seed: int = 0,
-    progress: ProgressCallback | None = None,
-    **options,
-) -> list[dict]:
-    """xi per (temperature, replica) of the 2D Ising model (the thesis's Fig. 1 data).
-
-    See ``ising_study`` for the protocol and ``**options``. Returns rows
-    ``{"L", "temperature", "replica", "xi"}``.
-    """
-    rows, _ = ising_study(L, temperatures, replicas=replicas,
-                          equilibration_sweeps=equilibration_sweeps, record_sweeps=record_sweeps,
-                          seed=seed, progress=progress, **options)
-    return rows
-
-
-def ising_profiles(
-    L: int,
-    temperatures: Sequence[float],
-    *,
-    replicas: int = 8,
-    equilibration_sweeps: int = 1000,
-    record_sweeps: int = 1000,
-    seed: int = 0,
-    progress: ProgressCallback | None = None,
-    **options,
-) -> list[dict]:
-    """C(r) per temperature, averaged over replicas, of the 2D Ising model (Fig. 2 data).
-
-    Same simulation as ``ising_scan`` for the same arguments. Returns rows
-    ``{"L", "temperature", "r", "c"}``.
-    """
-    _, rows = ising_study(L, temperatures, replicas=replicas,
-                          equilibration_sweeps=equilibration_sweeps, record_sweeps=record_sweeps,
-                          seed=seed, progress=progress, **options)
-    return rows

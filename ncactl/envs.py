@@ -14,8 +14,6 @@ see also docs/design.md "Performance design").
 - ``make_batched_env``: ``n`` episodes stepped together without autoreset. CartPole uses a numpy
   step of gymnasium's own equations (same expression order, so results are bitwise equal);
   others step a list of gymnasium envs in a loop.
-- ``AutoresetFilter``: drops the NEXT_STEP autoreset steps of gymnasium vector envs, which are
-  resets with reward 0 and must never enter a replay memory.
 """
 
 from __future__ import annotations
@@ -237,10 +235,6 @@ class EnvPool:
         """
         slot = int(self._rng.integers(self.size))
         return slot, self._obs[slot].copy()
-
-    def observation(self, slot: int) -> np.ndarray:
-        """A copy of slot ``slot``'s current observation, float32 [obs_dim]."""
-        return self._obs[slot].copy()
 
     def step(self, slot: int, action: int) -> tuple[np.ndarray, float, bool, bool]:
         """Advance slot ``slot`` by one step; reset it if the episode ended.
@@ -481,33 +475,3 @@ class BatchedGymEnv:
         """Close the gymnasium envs."""
         for env in self._envs:
             env.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# Autoreset safety for gymnasium vector envs
-# ---------------------------------------------------------------------------------------------
-
-
-class AutoresetFilter:
-    """Marks which steps of a NEXT_STEP-autoreset gymnasium vector env are real transitions.
-
-    In NEXT_STEP mode the step after a terminated/truncated step ignores the action and returns
-    a fresh reset with reward 0: that (obs, action, reward, next_obs) is not a transition. Call
-    once per ``vector_env.step`` with its terminated/truncated flags.
-
-    Args:
-        n: number of sub-environments.
-    """
-
-    def __init__(self, n: int) -> None:
-        self._prev_done = np.zeros(n, dtype=bool)
-
-    def reset(self) -> None:
-        """Forget the previous step (call after ``vector_env.reset``)."""
-        self._prev_done[:] = False
-
-    def __call__(self, terminated: np.ndarray, truncated: np.ndarray) -> np.ndarray:
-        """Return bool [n]: True where this step is a real transition, False on autoreset."""
-        valid = ~self._prev_done
-        self._prev_done = np.logical_or(terminated, truncated)
-        return valid

@@ -16,16 +16,30 @@ from ncactl.criticality import (
     correlation_length,
     correlation_profile,
     fit_inverse_correlation_length,
-    inverse_correlation_length,
-    ising_metropolis,
-    ising_profiles,
-    ising_scan,
     ising_study,
 )
+from ncactl.criticality import _simulate as ising_chains
 
 
 def _gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
+
+
+def inverse_correlation_length(x: torch.Tensor, *, normalisation: str = "ratio", **fit) -> torch.Tensor:
+    """``1 / xi`` of a record [T, C, H, W] by the explicit loss's path: profile, then the fit."""
+    r, c = correlation_profile(x, normalisation=normalisation)
+    return fit_inverse_correlation_length(r, c, **fit)
+
+
+def ising_metropolis(size: int, temperature, *, replicas: int, generator: torch.Generator,
+                     hot_start: bool | None = None, **sweeps) -> torch.Tensor:
+    """``ising_study``'s simulation of ``replicas`` chains (one temperature or one each), float [T, R, L, L]."""
+    temps = torch.as_tensor(temperature, dtype=torch.float64).flatten().expand(replicas)
+    return ising_chains(size, temps, generator=generator, hot_start=hot_start, **sweeps).float()
+
+
+def ising_scan(size: int, temperatures, **options) -> list[dict]:
+    return ising_study(size, temperatures, **options)[0]
 
 
 def _ar_field(frames: int, channels: int, size: int, xi: float, generator: torch.Generator):
@@ -363,8 +377,7 @@ def test_ising_scan_rows_match_the_public_estimator():
     assert calls and calls[-1] == (50, 50)  # one batched chunk of 20 + 30 sweeps
     assert [(row["temperature"], row["replica"]) for row in scan] == [
         (2.0, 0), (2.0, 1), (3.0, 0), (3.0, 1)]
-    assert scan == ising_scan(8, [2.0, 3.0], **kwargs)
-    assert profiles == ising_profiles(8, [2.0, 3.0], **kwargs)
+    assert (scan, profiles) == ising_study(8, [2.0, 3.0], **kwargs)  # deterministic
     # Re-run the same simulation by hand and score each replica as a [T, 1, L, L] record.
     spins = ising_metropolis(8, torch.tensor([2.0, 2.0, 3.0, 3.0]), replicas=4,
                              equilibration_sweeps=20, record_sweeps=30, generator=_gen(3))

@@ -1,4 +1,4 @@
-"""Tests for ncactl.envs: factory, environment pool paths, batched evaluation, autoreset filter."""
+"""Tests for ncactl.envs: factory, environment pool paths, batched evaluation."""
 
 import gymnasium as gym
 import numpy as np
@@ -8,7 +8,6 @@ from ncactl.envs import (
     CARTPOLE,
     ENV_INFO,
     LUNARLANDER,
-    AutoresetFilter,
     BatchedCartPole,
     BatchedGymEnv,
     EnvPool,
@@ -129,9 +128,9 @@ def test_cartpole_pool_keeps_a_step_count_per_slot():
         if terminated or truncated:
             steps[slot] = 0
             n_truncated += truncated
-            assert np.abs(pool.observation(slot)).max() <= 0.05  # a fresh reset
+            assert np.abs(pool._obs[slot]).max() <= 0.05  # a fresh reset
         else:
-            np.testing.assert_array_equal(pool.observation(slot), obs2)
+            np.testing.assert_array_equal(pool._obs[slot], obs2)
     assert n_truncated > 5
 
 
@@ -188,7 +187,7 @@ def test_lunarlander_pool_replaces_finished_episode_by_reset():
             break
     else:
         pytest.fail("random LunarLander episode did not end")
-    fresh = pool.observation(0)
+    fresh = pool._obs[0]
     assert fresh[1] > 1.3 and fresh[6] == 0 and fresh[7] == 0  # lander back at the top
 
 
@@ -289,42 +288,3 @@ def test_batched_gym_env_equals_single_envs(env_id):
     assert done.all() and (reward == 0).all()
     np.testing.assert_array_equal(batched.score, before)
     batched.close()
-
-
-# --- autoreset filter ---------------------------------------------------------------------------
-
-
-def cartpole_step_from_obs(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """gymnasium's CartPole step applied to float32 observations [n, 4] (approximate)."""
-    env = BatchedCartPole(len(obs))
-    env.reset(np.zeros(len(obs), dtype=int))
-    env._state = obs.T.astype(np.float64).copy()
-    return env.step(actions)[0]
-
-
-@pytest.mark.parametrize("mode", ["vector_entry_point", "sync"])
-def test_autoreset_filter_drops_every_autoreset_step(mode):
-    n = 8
-    vec = gym.make_vec(CARTPOLE, num_envs=n, vectorization_mode=mode, max_episode_steps=40)
-    rng = np.random.default_rng(13)
-    keep = AutoresetFilter(n)
-    obs, _ = vec.reset(seed=0)
-    keep.reset()
-    kept = dropped = 0
-    prev_done = np.zeros(n, dtype=bool)
-    for _ in range(400):
-        actions = rng.integers(0, 2, size=n)
-        obs2, reward, terminated, truncated, _ = vec.step(actions)
-        valid = keep(terminated, truncated)
-        np.testing.assert_array_equal(valid, ~prev_done)
-        # Autoreset steps: reward 0 and a fresh start state; real transitions follow the physics.
-        assert (reward[~valid] == 0).all() and (np.abs(obs2[~valid]) <= 0.05).all()
-        assert (reward[valid] == 1).all()
-        predicted = cartpole_step_from_obs(obs, actions)
-        np.testing.assert_allclose(predicted[valid], obs2[valid], atol=1e-4)
-        kept += valid.sum()
-        dropped += (~valid).sum()
-        prev_done = terminated | truncated
-        obs = obs2
-    assert dropped > 20 and kept > 1000
-    vec.close()

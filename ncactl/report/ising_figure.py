@@ -1,6 +1,6 @@
 """Ising validation figures (the thesis's Figs. 1-2; docs/method.md sections 6-7).
 
-Reads the rows of ``ncactl.criticality.ising_scan`` / ``ising_profiles`` as DataFrames; never
+Reads the scan and profile rows of ``ncactl.criticality.ising_study`` as DataFrames; never
 imports torch.
 """
 
@@ -95,8 +95,8 @@ def render_ising_figures(scan: pd.DataFrame, profiles: pd.DataFrame, out_dir: Pa
     """Write the xi(T) and C(r) figures of the Ising validation.
 
     Args:
-        scan: rows of ``ising_scan`` (columns L, temperature, replica, xi), one or more L.
-        profiles: rows of ``ising_profiles`` (columns L, temperature, r, c); the figure shows
+        scan: scan rows of ``ising_study`` (columns L, temperature, replica, xi), one or more L.
+        profiles: profile rows of ``ising_study`` (columns L, temperature, r, c); the figure shows
             the largest L at the temperatures nearest 2.0, T_c and 3.0.
         out_dir: created if missing.
 
