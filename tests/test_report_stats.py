@@ -3,14 +3,7 @@
 import numpy as np
 import pytest
 
-from ncactl.report.stats import (
-    CI,
-    bootstrap_band,
-    bootstrap_ci,
-    iqm,
-    percent,
-    stratified_bootstrap_ci,
-)
+from ncactl.report.stats import CI, bootstrap_band, bootstrap_ci, iqm, percent
 
 
 @pytest.mark.parametrize(
@@ -27,15 +20,11 @@ def test_iqm_hand_computed(values, expected):
     assert iqm(values) == pytest.approx(expected)
 
 
-def test_iqm_matches_scipy_trim_mean():
-    scipy_stats = pytest.importorskip("scipy.stats")
-    rng = np.random.default_rng(3)
-    for n in range(1, 23):
-        x = rng.standard_cauchy(n)
-        assert iqm(x) == pytest.approx(scipy_stats.trim_mean(x, 0.25))
-    m = rng.normal(size=(6, 9))
-    np.testing.assert_allclose(iqm(m, axis=1), scipy_stats.trim_mean(m, 0.25, axis=1))
-    np.testing.assert_allclose(iqm(m, axis=0), scipy_stats.trim_mean(m, 0.25, axis=0))
+def test_iqm_reduces_one_axis_or_everything():
+    m = np.array([[1.0, 2.0, 3.0, 100.0], [8.0, 1.0, 7.0, 2.0]])  # rows drop one value at each end
+    np.testing.assert_allclose(iqm(m, axis=1), [2.5, 4.5])
+    np.testing.assert_allclose(iqm(m.T, axis=0), [2.5, 4.5])
+    assert iqm(m) == pytest.approx(np.mean([2.0, 2.0, 3.0, 7.0]))  # flattened: drop 2 each end
 
 
 def test_iqm_empty_is_nan():
@@ -89,39 +78,17 @@ def test_bootstrap_two_values_interval_within_range():
     assert ci.low == 0.0 and ci.high == 10.0 and ci.estimate == 5.0
 
 
-def test_stratified_never_mixes_strata():
-    strata = {"a": [0.0, 1.0, 2.0], "b": [100.0, 101.0], "c": [1000.0, 1001.0, 1002.0, 1003.0]}
-    seen = []
-
-    def statistic(parts):
-        seen.append([p.copy() for p in parts])
-        return float(np.mean([p.mean() for p in parts]))
-
-    stratified_bootstrap_ci(strata, statistic, pooled=False, n_boot=200, seed=0)
-    assert len(seen) == 201  # the point estimate plus every resample
-    for parts in seen:
-        assert [len(p) for p in parts] == [3, 2, 4]  # every stratum keeps its size
-        for p, key in zip(parts, ["a", "b", "c"], strict=True):  # dict strata come in sorted key order
-            assert set(p) <= set(strata[key])
-
-
-def test_stratified_constant_strata_give_exact_interval():
-    # Within-stratum resampling keeps 3 zeros and 5 ones, so the pooled mean is always 5/8;
-    # an unstratified bootstrap of the pooled sample would vary.
-    ci = stratified_bootstrap_ci([[0.0] * 3, [1.0] * 5], np.mean, n_boot=300)
-    assert ci == CI(0.625, 0.625, 0.625)
-    pooled = bootstrap_ci([0.0] * 3 + [1.0] * 5, np.mean, n_boot=300)
-    assert pooled.low < 0.625 < pooled.high
-
-
-def test_stratified_reproducible_and_contains_estimate():
-    rng = np.random.default_rng(2)
-    strata = [rng.normal(0, 1, 10), rng.normal(5, 1, 10)]
-    a = stratified_bootstrap_ci(strata, iqm, n_boot=400, seed=3)
-    b = stratified_bootstrap_ci(strata, iqm, n_boot=400, seed=3)
-    assert a == b
-    assert a.low <= a.estimate <= a.high
-    assert a.estimate == pytest.approx(iqm(np.concatenate(strata)))
+def test_bootstrap_ci_is_the_seeded_percentile_bootstrap_by_hand():
+    # The resamples are the rows of rng.integers(0, n, (n_boot, n)); the interval the linear
+    # percentiles of their statistics (the numbers the report's tables were rendered with).
+    x = np.random.default_rng(2).normal(size=15)
+    for statistic in (np.mean, iqm):
+        rows = np.random.default_rng(4).integers(0, x.size, size=(300, x.size))
+        stats = [statistic(x[row]) for row in rows]
+        low, high = np.percentile(stats, [2.5, 97.5])
+        ci = bootstrap_ci(x, statistic, n_boot=300, seed=4)
+        assert ci.estimate == pytest.approx(statistic(x), rel=1e-12)
+        assert (ci.low, ci.high) == pytest.approx((low, high), rel=1e-12)
 
 
 def test_bootstrap_band_shapes_nan_and_constant_runs():

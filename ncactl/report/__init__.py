@@ -6,14 +6,7 @@ ncactl module.
 
 from ncactl.report.document import write_report
 from ncactl.report.paper import paper_row
-from ncactl.report.stats import (
-    CI,
-    bootstrap_band,
-    bootstrap_ci,
-    iqm,
-    percent,
-    stratified_bootstrap_ci,
-)
+from ncactl.report.stats import CI, bootstrap_band, bootstrap_ci, iqm, percent
 from ncactl.report.tables import experiment_table, write_table
 
 __all__ = [
@@ -24,7 +17,6 @@ __all__ = [
     "iqm",
     "paper_row",
     "percent",
-    "stratified_bootstrap_ci",
     "write_report",
     "write_table",
 ]
