@@ -34,7 +34,7 @@ import torch
 
 from benchmarks.ddqn_step import Learner
 from ncactl import evaluate
-from ncactl.envs import env_info
+from ncactl.env_facts import env_info
 from ncactl.nca import NCA, run_env_step
 from ncactl.pretrain import pretrain
 from ncactl.protocol import expand

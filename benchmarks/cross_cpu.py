@@ -71,7 +71,8 @@ def child() -> None:
     import torch
 
     from ncactl.ddqn import train_ddqn
-    from ncactl.pretrain import build_nca, pretrain
+    from ncactl.nca import build_nca
+    from ncactl.pretrain import pretrain
     from ncactl.specs import RunSpec, deep_merge, load_experiments
     from ncactl.store import RunRecorder
 
@@ -82,7 +83,7 @@ def child() -> None:
     started, cpu = time.perf_counter(), time.process_time()
     pre = pretrain(spec, 0, recorder.logger("pretrain"))
     pre_s = time.perf_counter() - started
-    state = pre.state if pre.state else {k: v.detach() for k, v in build_nca(spec, 0).params.items()}
+    state = pre.state if pre.state else build_nca(spec, 0).snapshot()
     result = train_ddqn(spec, 0, state, recorder.logger("train"))
     for step, episode, env_seed, score, length in result.evals:
         recorder.add_eval("validation", step, episode, env_seed, score, length)

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -49,25 +48,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ncactl import records
-from ncactl.envs import EnvPool, env_info, scale_observation
+from ncactl.envs import EnvPool, scale_observation
 from ncactl.evaluate import run_episodes
-from ncactl.nca import NCA, LatticePool, bound_penalty, random_lattices, run_env_step, stack_params
+from ncactl.nca import NCA, LatticePool, bound_penalty, build_nca, random_lattices, run_env_step, stack_params
+from ncactl.records import EvalRow, TrainingResult
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import RunSpec
-
-
-@dataclass
-class ControlResult:
-    """What a control-training run returns: final and best weights, the validation curve."""
-
-    state: dict[str, Tensor]
-    best_state: dict[str, Tensor]
-    curve_steps: list[int] = field(default_factory=list)
-    curve_scores: list[float] = field(default_factory=list)
-    evals: list[tuple[int, int, int, float, int]] = field(default_factory=list)
-    nonfinite_replaced: int = 0
-    wall_s: float = 0.0
 
 
 def epsilon(step: int, spec) -> float:
@@ -191,16 +178,18 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
 
 def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                log: records.Log = records.no_log,
-               progress: records.Progress = records.no_progress, device: str = "cpu") -> ControlResult:
+               progress: records.Progress = records.no_progress, device: str = "cpu") -> TrainingResult:
     """Train a pre-trained NCA (or the mlp control) with Double DQN; return its weights and validation curve.
 
     The networks, lattices and learning batches live on ``device``; every random draw is made on
     the CPU, and the returned weights are on the CPU.
+
+    Returns:
+        the final weights, those of the best validation point, and the validation curve (every
+        ``validate_every`` steps and the last) with its episodes.
     """
-    d, info, started = spec.ddqn, env_info(spec.env.id), time.time()
-    policy = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
-    policy.params.load_state_dict(initial_state)
-    policy.to(device)
+    d, started = spec.ddqn, time.time()
+    policy = build_nca(spec, seed, initial_state).to(device)
     target = copy.deepcopy(policy)
     optimiser = torch.optim.AdamW(policy.parameters(), lr=d.lr, weight_decay=d.weight_decay)
     persistent = d.lattice_regime == "persistent"
@@ -209,11 +198,11 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     # persistent regime: one lattice per environment-pool slot, living as long as its episode
     slot_lattices = LatticePool(d.env_pool, spec.nca, lattice_gen, device) if persistent else None
     envs = EnvPool(spec.env.id, d.env_pool, spec.env.max_steps, numpy_rng(seed, "env"))
-    memory = ReplayMemory(info.obs_dim, d.early_memory, d.memory, d.early_fraction,
+    memory = ReplayMemory(policy.n_obs, d.early_memory, d.memory, d.early_fraction,
                           policy.spec_shape() if persistent else None)
     explore, replay, eval_rng = numpy_rng(seed, "explore"), numpy_rng(seed, "replay"), numpy_rng(seed, "eval")
     fire = torch_generator(seed, "fire")
-    result = ControlResult(state={}, best_state=copy.deepcopy(initial_state))
+    result = TrainingResult(state={}, best_state=copy.deepcopy(initial_state))
     best = -np.inf
 
     def act(step: int) -> float:
@@ -229,7 +218,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
             scaled, before = scale_observation(spec.env.id, obs), x
             with torch.no_grad():
                 x, q = run_env_step(policy.stacked(), x, torch.from_numpy(scaled).view(1, 1, -1), policy, fire)
-            action = int(explore.integers(info.n_actions)) if explore.random() < eps else int(q[0, 0].argmax())
+            action = int(explore.integers(policy.n_actions)) if explore.random() < eps else int(q[0, 0].argmax())
             next_obs, reward, terminated, truncated = envs.step(slot, action)
             if d.reward == "failure":
                 reward = -1.0 if terminated else 0.0
@@ -264,18 +253,18 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
             score = float(scores.mean())
             result.curve_steps.append(step)
             result.curve_scores.append(score)
-            result.evals.extend((step, e, int(s), float(v), int(n_))
+            result.evals.extend(EvalRow(step, e, int(s), float(v), int(n_))
                                 for e, (s, v, n_) in enumerate(zip(seeds, scores, lengths, strict=True)))
             values[records.VALIDATION_SCORE] = score
             if score > best:
                 best = score
-                result.best_state = {k: v.detach().cpu().clone() for k, v in policy.params.items()}
+                result.best_state = policy.snapshot()
         log(step, values)
         progress(step, d.steps)
     result.nonfinite_replaced = lattices.nonfinite_replaced + (slot_lattices.nonfinite_replaced if persistent else 0)
     values = {records.TRAIN_NONFINITE: float(result.nonfinite_replaced)}
     log(d.steps, values)
-    result.state = {k: v.detach().cpu().clone() for k, v in policy.params.items()}
+    result.state = policy.snapshot()
     result.wall_s = time.time() - started
     envs.close()
     return result

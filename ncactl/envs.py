@@ -5,9 +5,8 @@ stored start state, run K steps from it, put the reached state back, replace fin
 fresh resets) and section 5 (evaluate a whole ES population at once on vectorised environments,
 see also docs/design.md "Performance design").
 
-- ``ENV_INFO`` / ``make_env``: the two supported gymnasium ids with their sizes, step caps,
-  observation scales and success thresholds. CartPole-v1 is made with ``max_episode_steps=2000``
-  (gymnasium's default is 500); LunarLander-v3 has 4 discrete actions.
+- ``make_env``: a supported gymnasium id (its facts: :mod:`ncactl.env_facts`), truncated after
+  ``max_steps``. CartPole-v1 is made with ``max_episode_steps=2000`` (gymnasium's default is 500).
 - ``EnvPool``: CartPole keeps one gymnasium env and a stored state per slot (its state is
   settable); every other env keeps one live gymnasium instance per slot (Box2D state is not
   settable). Both give the same transitions for the same actions and reset seeds.
@@ -18,7 +17,6 @@ see also docs/design.md "Performance design").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol
 
 import gymnasium as gym
@@ -27,82 +25,9 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.utils import seeding
 from gymnasium.wrappers import TimeLimit
 
-from ncactl.specs import ENV_SHAPES
+from ncactl.env_facts import BANDIT, CARTPOLE, DEFAULT_MAX_STEPS, env_info
 
-CARTPOLE = "CartPole-v1"
-LUNARLANDER = "LunarLander-v3"
-BANDIT = "ContextualBandit-v0"
-DEFAULT_MAX_STEPS = 2000
 _SEED_BOUND = 2**32  # reset seeds are drawn in [0, 2**32)
-
-
-def _frozen(values: list[float]) -> np.ndarray:
-    array = np.asarray(values, dtype=np.float32)
-    array.setflags(write=False)
-    return array
-
-
-@dataclass(frozen=True, eq=False)  # eq=False: ndarray fields make == ambiguous
-class EnvInfo:
-    """Static facts about one supported environment.
-
-    Attributes:
-        obs_dim: observation size.
-        n_actions: number of discrete actions.
-        max_steps: default episode cap (docs/method.md section 4: validation runs up to 2000 steps).
-        obs_scale: float32 [obs_dim], read-only. Divide an observation by it
-            (``scale_observation``) so typical values lie roughly in [-1, 1].
-        success_low: score counted as "training propensity" success (CartPole 150, Lunar 100).
-        success_high: score counted as policy success (CartPole 500, LunarLander 200).
-        score: what an episode's score is: ``"steps"`` survived or episode ``"return"``.
-    """
-
-    obs_dim: int
-    n_actions: int
-    max_steps: int
-    obs_scale: np.ndarray
-    success_low: float
-    success_high: float
-    score: str
-
-
-# Observation scales: the 99-99.9th percentile of |obs| over 300 random-action episodes and 20
-# episodes of a noisy balancing controller (CartPole), 100 random and 60 heuristic / noisy
-# heuristic episodes (LunarLander), rounded. CartPole: x and theta use the termination bounds
-# 2.4 m and 12 deg = 0.2095 rad; |xdot| q99.9 = 1.8 (max 2.0), |thetadot| q99.9 = 2.7 (max 3.1).
-# LunarLander: |x| <= 1.0; y starts near 1.4 (max 1.6); |vx|, |vy| q99 ~ 1.5; |angle| q99 1.7
-# on random episodes, < 0.5 when controlled; |angular velocity| q99 2.5; legs are 0/1 flags.
-# (Variengien et al. multiplied CartPole observations by [2.0, 0.25, 4.0, 0.15] instead, which
-# maps the same ranges to about [-4.8, 4.8] x [-0.5, 0.5] x [-0.84, 0.84] x [-0.45, 0.45].)
-ENV_INFO: dict[str, EnvInfo] = {
-    CARTPOLE: EnvInfo(
-        obs_dim=ENV_SHAPES[CARTPOLE][0],
-        n_actions=ENV_SHAPES[CARTPOLE][1],
-        max_steps=DEFAULT_MAX_STEPS,
-        obs_scale=_frozen([2.4, 2.0, 0.2095, 3.0]),
-        success_low=150.0,
-        success_high=500.0,
-        score="steps",
-    ),
-    LUNARLANDER: EnvInfo(
-        obs_dim=ENV_SHAPES[LUNARLANDER][0],
-        n_actions=ENV_SHAPES[LUNARLANDER][1],
-        max_steps=DEFAULT_MAX_STEPS,
-        obs_scale=_frozen([1.0, 1.5, 1.5, 1.5, 1.5, 2.5, 1.0, 1.0]),
-        success_low=100.0,
-        success_high=200.0,
-        score="return",
-    ),
-    BANDIT: EnvInfo(
-        obs_dim=ENV_SHAPES[BANDIT][0],
-        n_actions=ENV_SHAPES[BANDIT][1],
-        max_steps=1,
-        obs_scale=_frozen([1.0, 1.0, 1.0, 1.0]),
-        success_low=0.5,
-        success_high=0.9,
-        score="return",
-    ),
-}
 
 
 class ContextualBandit(gym.Env):
@@ -127,15 +52,6 @@ class ContextualBandit(gym.Env):
 
 
 gym.register(id=BANDIT, entry_point=ContextualBandit)
-
-
-def env_info(env_id: str) -> EnvInfo:
-    """Return the ``EnvInfo`` of ``env_id``; ValueError for an unsupported id."""
-    try:
-        return ENV_INFO[env_id]
-    except KeyError:
-        known = ", ".join(sorted(ENV_INFO))
-        raise ValueError(f"unknown environment {env_id!r}; supported: {known}") from None
 
 
 def scale_observation(env_id: str, obs: np.ndarray) -> np.ndarray:

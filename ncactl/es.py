@@ -1,6 +1,7 @@
 """Control training with the elitist (mu+lambda) evolution strategy (docs/method.md section 5).
 
-The thesis's Appendices B-D. One generation, read top to bottom (:func:`evolve`):
+The thesis's Appendices B-D. One generation, read top to bottom (:func:`train_es`, with the
+optimiser :class:`ElitistES` asked for a population and told its fitness):
 
 1. evaluate every individual: fitness = mean validation score over ``episodes`` episodes from
    fresh resets (the whole population in one batched rollout);
@@ -30,51 +31,27 @@ where ``U < p_j``. Two update rules (``ESSpec.rule``):
   of a tensor sets ``p_j = 1`` more often than not, and from then on that tensor has every entry
   mutated. Kept as an option so the paper's reading can be tried.
 
-The ES core knows parameters and fitness only: :func:`evolve` takes a batched
-``fitness_fn(params [P, ...]) -> [P]``. :func:`train_es` supplies the one that meets the
-environment (:func:`ncactl.evaluate.run_episodes`) and records the run.
+The ES core knows parameters and fitness only (evosax's ask/tell): :meth:`ElitistES.ask` gives the
+population to evaluate, :meth:`ElitistES.tell` takes its fitness [P]. :func:`train_es` owns the
+loop: ask, evaluate on the environment (:func:`ncactl.evaluate.run_episodes`), tell, record.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from ncactl import records
-from ncactl.envs import env_info
 from ncactl.evaluate import run_episodes
-from ncactl.nca import NCA, Params
+from ncactl.nca import Params, build_nca
+from ncactl.records import EvalRow, TrainingResult
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import ESSpec, RunSpec
-
-FitnessFn = Callable[[Params], "Tensor | np.ndarray"]
-"""Batched fitness: population parameters (tensors [P, ...]) -> fitness [P], higher is better."""
-
-
-@dataclass
-class ESResult:
-    """What an ES run returns (the same fields as DDQN's ``ControlResult``).
-
-    ``state`` and ``best_state`` are both the best individual of the last generation; the curve
-    holds the best fitness of every generation (step = generation index, 0 = the initial
-    population); ``evals`` rows ``(generation, episode, env_seed, score, length)`` are the best
-    individual's episodes; ``nonfinite_replaced`` counts individuals dropped for non-finite
-    parameters.
-    """
-
-    state: dict[str, Tensor]
-    best_state: dict[str, Tensor]
-    curve_steps: list[int] = field(default_factory=list)
-    curve_scores: list[float] = field(default_factory=list)
-    evals: list[tuple[int, int, int, float, int]] = field(default_factory=list)
-    nonfinite_replaced: int = 0
-    wall_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -239,33 +216,60 @@ def finite_individuals(population: Population) -> Tensor:
     return finite
 
 
-def evolve(population: Population, fitness_fn: FitnessFn, spec: ESSpec,
-           generator: torch.Generator) -> Iterator[tuple[int, Population, Tensor]]:
-    """Run ``spec.generations`` generations; yield each evaluated one.
+class ElitistES:
+    """The (mu+lambda)-ES as ask/tell: it sees parameters and fitness, nothing of environments.
 
-    Yields ``(generation, population, fitness [P] float64)`` after evaluating each generation
-    (0 = the given population) and breeds the next one unless it was the last. An individual
-    with non-finite parameters gets fitness -inf, so it is never selected.
+    ``ask()`` returns the population to evaluate: the given one first, then, once its fitness was
+    told, the next generation bred from it (:func:`next_generation`, draws from ``generator``).
+    ``tell(fitness)`` takes that population's fitness [P]. An individual with non-finite
+    parameters gets fitness -inf, so it is never selected.
 
-    Raises:
-        records.TrainingDiverged: every individual of a generation is non-finite.
+    Args:
+        population: the first generation (2 * mu individuals in a run).
+        spec: ``mu``, the mutation and its rule.
+        generator: the only source of randomness of the breeding.
     """
-    for generation in range(spec.generations):
-        finite = finite_individuals(population)
-        if not finite.any():
-            raise records.TrainingDiverged(f"every ES individual is non-finite at generation {generation}")
-        fitness = torch.as_tensor(fitness_fn(population.params), dtype=torch.float64).clone()
-        fitness[~finite] = -math.inf
-        yield generation, population, fitness
-        if generation + 1 < spec.generations:
-            population = next_generation(population, fitness, spec, generator)
+
+    def __init__(self, population: Population, spec: ESSpec, generator: torch.Generator) -> None:
+        self.population, self.spec, self.generator = population, spec, generator
+        self.finite: Tensor | None = None  # bool [P] of the asked population
+        self.fitness: Tensor | None = None  # float64 [P] told for it
+
+    def ask(self) -> Population:
+        """The population to evaluate (asking again before a tell gives the same one).
+
+        Raises:
+            records.TrainingDiverged: every individual is non-finite.
+        """
+        if self.fitness is not None:
+            self.population = next_generation(self.population, self.fitness, self.spec, self.generator)
+            self.fitness = None
+        self.finite = finite_individuals(self.population)
+        if not self.finite.any():
+            raise records.TrainingDiverged("every ES individual is non-finite")
+        return self.population
+
+    def tell(self, fitness: Tensor | np.ndarray) -> Tensor:
+        """Take the asked population's fitness [P], higher is better.
+
+        Returns:
+            the fitness as selection sees it: float64 [P], -inf for non-finite individuals.
+        """
+        if self.finite is None:
+            raise RuntimeError("tell() before ask(): there is no population to take fitness for")
+        fitness = torch.as_tensor(fitness, dtype=torch.float64).clone()
+        if fitness.shape != (len(self.population),):
+            raise ValueError(f"fitness must be [{len(self.population)}], got {tuple(fitness.shape)}")
+        fitness[~self.finite] = -math.inf
+        self.fitness = fitness
+        return fitness
 
 
 # ----------------------------------------------------------------------------- control training
 
 def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
              log: records.Log = records.no_log,
-             progress: records.Progress = records.no_progress, device: str = "cpu") -> ESResult:
+             progress: records.Progress = records.no_progress, device: str = "cpu") -> TrainingResult:
     """Evolve a population of copies of a pre-trained NCA; return the best individual.
 
     Fitness is the mean validation score over ``spec.es.episodes`` episodes from fresh resets
@@ -277,39 +281,38 @@ def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     the population it is evaluated in. Each generation logs ES_BEST, ES_MEAN, ES_SIGMA, ES_P
     and VALIDATION_SCORE (= the best fitness) at step = generation index. The population (and
     every ES operator) stays on the CPU; its fitness episodes run on ``device``.
+
+    Returns:
+        ``state`` and ``best_state`` both the best individual of the last generation; the curve
+        holds the best fitness of every generation (step = generation index, 0 = the initial
+        population); ``evals`` the best individual's episodes of every generation;
+        ``nonfinite_replaced`` counts individuals dropped for non-finite parameters.
     """
-    es, info, started = spec.es, env_info(spec.env.id), time.time()
-    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
-    nca.params.load_state_dict(initial_state)
-    start = initial_population({k: v.detach() for k, v in nca.params.items()}, 2 * es.mu, es)
+    es, started = spec.es, time.time()
+    nca = build_nca(spec, seed, initial_state)
+    optimiser = ElitistES(initial_population(nca.snapshot(), 2 * es.mu, es), es, torch_generator(seed, "mutation"))
+    nca.to(device)
     eval_rng = numpy_rng(seed, "eval")
-    last: dict = {}  # the latest generation's seeds and episodes, for the best individual's eval rows
-
-    def fitness_fn(params: Params) -> np.ndarray:
-        size = next(iter(params.values())).shape[0]
-        seeds = episode_seeds(eval_rng, es.episodes, evaluation=True)
-        episodes = run_episodes({k: v.to(device) for k, v in params.items()}, nca.to(device), spec.env.id,
-                                np.repeat(seeds[:, None], size, axis=1), spec.env.max_steps)
-        last.update(seeds=seeds, episodes=episodes)
-        return episodes.score.mean(axis=0)
-
-    result = ESResult(state={}, best_state={})
-    for generation, population, fitness in evolve(start, fitness_fn, es, torch_generator(seed, "mutation")):
+    result = TrainingResult(state={}, best_state={})
+    for generation in range(es.generations):
+        population = optimiser.ask()
+        seeds = episode_seeds(eval_rng, es.episodes, evaluation=True)  # [E], shared by every individual
+        episodes = run_episodes({k: v.to(device) for k, v in population.params.items()}, nca, spec.env.id,
+                                np.repeat(seeds[:, None], len(population), axis=1), spec.env.max_steps)
+        fitness = optimiser.tell(episodes.score.mean(axis=0))  # [P]
         best = int(truncation_select(fitness, 1)[0])
         best_fitness = float(fitness[best])
-        episodes, seeds = last["episodes"], last["seeds"]
         result.curve_steps.append(generation)
         result.curve_scores.append(best_fitness)
-        result.evals.extend((generation, e, int(seeds[e]), float(episodes.score[e, best]),
-                             int(episodes.length[e, best])) for e in range(es.episodes))
-        result.nonfinite_replaced += int((~finite_individuals(population)).sum())
+        result.evals.extend(EvalRow(generation, e, int(seeds[e]), float(episodes.score[e, best]),
+                                    int(episodes.length[e, best])) for e in range(es.episodes))
+        result.nonfinite_replaced += int((~optimiser.finite).sum())
         log(generation, {records.ES_BEST: best_fitness,
                          records.ES_MEAN: float(fitness[torch.isfinite(fitness)].mean()),
                          records.ES_SIGMA: float(population.sigma.mean()),
                          records.ES_P: float(population.p.mean()),
                          records.VALIDATION_SCORE: best_fitness})
         progress(generation + 1, es.generations)
-        result.state = population.individual(best)
-    result.best_state = {k: v.clone() for k, v in result.state.items()}
+    result.state = result.best_state = population.individual(best)
     result.wall_s = time.time() - started
     return result

@@ -32,7 +32,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ncactl.envs import env_info, make_batched_env, scale_observation
+from ncactl.env_facts import env_info
+from ncactl.envs import make_batched_env, scale_observation
 from ncactl.nca import NCA, Params, random_lattices, run_env_step
 from ncactl.seeding import EpisodeStreams, RandomSource, uniform
 

@@ -22,9 +22,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ncactl import cells
+from ncactl.env_facts import env_info
 from ncactl.layout import io_layout
-from ncactl.seeding import RandomSource, uniform, uniform_steps
-from ncactl.specs import NCASpec
+from ncactl.seeding import RandomSource, torch_generator, uniform, uniform_steps
+from ncactl.specs import NCASpec, RunSpec
 
 Params = dict[str, Tensor]
 
@@ -198,6 +199,25 @@ class NCA(nn.Module):
 
     def n_parameters(self) -> int:
         return sum(p.numel() for p in self.params.values())
+
+    def snapshot(self) -> Params:
+        """The weights as they are now: detached CPU copies, no population dimension."""
+        return {name: p.detach().cpu().clone() for name, p in self.params.items()}
+
+
+def build_nca(spec: RunSpec, seed: int, state: Params | None = None) -> NCA:
+    """The run's network (NCA or mlp control) sized for its environment, on the CPU.
+
+    Args:
+        spec: the run; ``spec.nca`` and ``spec.env.id`` decide the shapes.
+        seed: the run seed; the weights are drawn from its ``init`` stream.
+        state: one network's tensors (no population dimension) to load instead, or None.
+    """
+    info = env_info(spec.env.id)
+    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
+    if state is not None:
+        nca.params.load_state_dict(state)
+    return nca
 
 
 def stack_params(members: list[Params]) -> Params:

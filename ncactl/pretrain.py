@@ -27,12 +27,12 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ncactl import criticality, records
-from ncactl.envs import ENV_INFO
 from ncactl.nca import (
     NCA,
     LatticePool,
     Params,
     bound_penalty,
+    build_nca,
     flat_index,
     random_lattices,
     read_outputs,
@@ -50,12 +50,6 @@ class PretrainResult:
     final_xi: float
     final_loss: float  # mean task loss over the last 50 steps (NaN without steps)
     nonfinite_replaced: int
-
-
-def build_nca(spec: RunSpec, seed: int) -> NCA:
-    """A fresh NCA for the run's environment, initialised from the run's ``init`` stream."""
-    info = ENV_INFO[spec.env.id]
-    return NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
 
 
 def random_positions(batch: int, n_cells: int, nca: NCA, generator: torch.Generator) -> Tensor:
@@ -205,6 +199,5 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
         log(step, values)
         progress(step, p.steps)
     final_loss = sum(task_losses[-50:]) / len(task_losses[-50:]) if task_losses else float("nan")
-    state = {name: param.detach().cpu().clone() for name, param in nca.params.items()}
-    return PretrainResult(state, xi, final_loss, pool.nonfinite_replaced)
+    return PretrainResult(nca.snapshot(), xi, final_loss, pool.nonfinite_replaced)
 

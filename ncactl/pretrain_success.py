@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import torch
 
 from ncactl import criticality
-from ncactl.nca import NCA, Params
-from ncactl.pretrain import build_nca, xi_of, xi_record
+from ncactl.nca import NCA, Params, build_nca
+from ncactl.pretrain import xi_of, xi_record
 from ncactl.reach import input_reach
 from ncactl.seeding import torch_generator
 from ncactl.specs import PretrainSpec, RunSpec

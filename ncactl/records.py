@@ -1,4 +1,5 @@
-"""Metric names and the logging callback every training loop emits records through.
+"""Metric names, the logging callback every training loop emits records through, and the result
+a control training returns.
 
 Training code never writes files: it calls ``log(step, {name: value})`` and returns its
 result; the store decides where records go (docs/design.md, data flow). Names are ``stage/name``
@@ -8,6 +9,11 @@ strings defined once, here.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, NamedTuple
+
+if TYPE_CHECKING:  # records stays a leaf without torch; the weights are torch tensors
+    from torch import Tensor
 
 Log = Callable[[int, dict[str, float]], None]
 Progress = Callable[[int, int], None]
@@ -38,3 +44,42 @@ def no_log(step: int, values: dict[str, float]) -> None:
 
 def no_progress(done: int, total: int) -> None:
     """A progress callback that shows nothing."""
+
+
+class EvalRow(NamedTuple):
+    """One validation episode of a control training.
+
+    ``step`` is the DDQN optimisation step or the ES generation of the validation point;
+    ``episode`` its index there; ``env_seed`` the reset seed (which also seeds the episode's
+    lattice and fire masks); ``score`` steps survived or return; ``length`` steps taken.
+    """
+
+    step: int
+    episode: int
+    env_seed: int
+    score: float
+    length: int
+
+
+@dataclass
+class TrainingResult:
+    """What a control training (DDQN or ES) returns.
+
+    Attributes:
+        state: the final weights (ES: the best individual of the last generation), CPU tensors
+            without a population dimension.
+        best_state: the weights of the best validation point (ES: the same as ``state``).
+        curve_steps, curve_scores: the validation curve [V]: step (optimisation step or
+            generation) and mean score (ES: the best fitness) of every validation point.
+        evals: every validation episode behind the curve (ES: the best individual's).
+        nonfinite_replaced: lattices (DDQN) or individuals (ES) replaced for non-finite values.
+        wall_s: seconds the training took.
+    """
+
+    state: dict[str, Tensor]
+    best_state: dict[str, Tensor]
+    curve_steps: list[int] = field(default_factory=list)
+    curve_scores: list[float] = field(default_factory=list)
+    evals: list[EvalRow] = field(default_factory=list)
+    nonfinite_replaced: int = 0
+    wall_s: float = 0.0

@@ -19,10 +19,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from ncactl.env_facts import CARTPOLE, ENV_INFO
 from ncactl.layout import io_layout
-
-ENV_SHAPES = {"CartPole-v1": (4, 2), "LunarLander-v3": (8, 4), "ContextualBandit-v0": (4, 2)}
-"""(observations, actions) per environment, for validating the lattice layout."""
 
 
 class SpecError(ValueError):
@@ -57,8 +55,8 @@ def _drop_added_defaults(model: Spec, payload: dict) -> dict:
 
 
 class EnvSpec(Spec):
-    id: Literal[tuple(ENV_SHAPES)] = Field(  # the supported ids, written once in ENV_SHAPES
-        "CartPole-v1", description="gymnasium environment id (ContextualBandit-v0: ncactl's one-step sanity "
+    id: Literal[tuple(ENV_INFO)] = Field(  # the supported ids, written once in env_facts
+        CARTPOLE, description="gymnasium environment id (ContextualBandit-v0: ncactl's one-step sanity "
                                    "task, reward 1 for action [obs_0 > 0])")
     max_steps: int = Field(2000, ge=1, description="episode step cap (the paper: 2000)")
 
@@ -275,15 +273,15 @@ class RunSpec(Spec):
 
     @model_validator(mode="after")
     def _failure_reward_is_cartpole(self) -> "RunSpec":
-        if self.ddqn.reward == "failure" and self.env.id != "CartPole-v1":
+        if self.ddqn.reward == "failure" and self.env.id != CARTPOLE:
             raise ValueError("ddqn.reward: failure is CartPole's survival reward; use env for " + self.env.id)
         return self
 
     @model_validator(mode="after")
     def _cells_fit(self) -> "RunSpec":
-        obs, actions = ENV_SHAPES[self.env.id]
+        info = ENV_INFO[self.env.id]
         try:
-            io_layout(self.nca.height, self.nca.width, obs, actions, self.nca.input_repeat)
+            io_layout(self.nca.height, self.nca.width, info.obs_dim, info.n_actions, self.nca.input_repeat)
         except ValueError as error:
             raise ValueError(f"nca.height/nca.width: {error} ({self.env.id})") from None
         return self

@@ -9,7 +9,8 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from ncactl import ddqn, records
 from ncactl.ddqn import epsilon, polyak, td_targets, train_ddqn
-from ncactl.envs import ENV_INFO, EnvPool
+from ncactl.env_facts import ENV_INFO
+from ncactl.envs import EnvPool
 from ncactl.nca import NCA, random_lattices
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import EVAL_SEED_OFFSET
@@ -143,9 +144,10 @@ def test_loop_logs_and_validates_on_schedule(tiny_spec):
     assert [s for s, v in calls if records.VALIDATION_SCORE in v] == [3, 6] == result.curve_steps
     assert [v[records.VALIDATION_SCORE] for _, v in calls if records.VALIDATION_SCORE in v] == result.curve_scores
     assert len(result.evals) == 2 * d.validate_episodes
-    for _step, _episode, seed, score, length in result.evals:
-        assert seed >= EVAL_SEED_OFFSET  # never a training seed
-        assert 1 <= length <= tiny_spec.env.max_steps and score == length  # CartPole: steps survived
+    assert [(row.step, row.episode) for row in result.evals] == [(s, e) for s in (3, 6) for e in range(d.validate_episodes)]
+    for row in result.evals:
+        assert row.env_seed >= EVAL_SEED_OFFSET  # never a training seed
+        assert 1 <= row.length <= tiny_spec.env.max_steps and row.score == row.length  # CartPole: steps survived
     assert set(result.state) == set(result.best_state) == set(fresh_state(tiny_spec))
     assert result.nonfinite_replaced == 0
 
@@ -156,9 +158,9 @@ def test_lunarlander_runs_with_returns_as_scores(make_spec):
     start = {k: v.detach().clone() for k, v in NCA(spec.nca, 8, 4, gen(0)).params.items()}
     result = train_ddqn(spec, 0, start)
     assert result.curve_steps == [3]
-    scores = [e[3] for e in result.evals]
-    assert all(1 <= e[4] <= spec.env.max_steps for e in result.evals)
-    assert any(s != e[4] for s, e in zip(scores, result.evals, strict=True))  # a return, not a length
+    scores = [e.score for e in result.evals]
+    assert all(1 <= e.length <= spec.env.max_steps for e in result.evals)
+    assert any(e.score != e.length for e in result.evals)  # a return, not a length
     assert result.curve_scores == [pytest.approx(sum(scores) / len(scores))]
 
 

@@ -4,10 +4,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from ncactl.env_facts import CARTPOLE, ENV_INFO, LUNARLANDER
 from ncactl.envs import (
-    CARTPOLE,
-    ENV_INFO,
-    LUNARLANDER,
     BatchedCartPole,
     BatchedGymEnv,
     EnvPool,

@@ -8,8 +8,8 @@ import torch
 
 from ncactl import records
 from ncactl.es import (
+    ElitistES,
     Population,
-    evolve,
     initial_population,
     layerwise_crossover,
     mutate,
@@ -121,27 +121,50 @@ def test_next_generation_is_parents_plus_children():
     assert parents == {tuple(population.params["t0"][i].tolist()) for i in (4, 5, 6, 7)}
 
 
-def test_elitism_never_loses_the_best_under_a_deterministic_fitness():
-    spec = ESSpec(mu=6, generations=25, sigma0=0.3, p0=0.5, tensor_fraction=0.3)
-    start = _population(12, seed=10)
-    start = initial_population({k: v[0] for k, v in start.params.items()}, 12, spec)
-    target = {k: torch.full(v.shape[1:], 1.0) for k, v in start.params.items()}
-
-    def fitness_fn(params):
+def _quadratic(target: dict[str, torch.Tensor]):
+    """Fitness of a population [P, ...]: minus the distance to ``target``, no environment at all."""
+    def fitness(params: dict[str, torch.Tensor]) -> torch.Tensor:
         return -torch.sqrt(sum((v - target[k]).square().flatten(1).sum(dim=1) for k, v in params.items()))
+    return fitness
 
-    bests = [float(f.max()) for _, _, f in evolve(start, fitness_fn, spec, torch.Generator().manual_seed(11))]
-    assert len(bests) == 25
-    assert all(b >= a for a, b in zip(bests, bests[1:], strict=False))
-    assert bests[-1] > bests[0]
+
+def test_ask_tell_by_hand_improves_a_quadratic_and_never_loses_the_best():
+    spec = ESSpec(mu=6, sigma0=0.3, p0=0.5, tensor_fraction=0.3)
+    one = {k: v[0] for k, v in _population(1, seed=10).params.items()}
+    optimiser = ElitistES(initial_population(one, 12, spec), spec, torch.Generator().manual_seed(11))
+    fitness_of = _quadratic({k: torch.full(v.shape, 1.0) for k, v in one.items()})
+    bests = []
+    for _ in range(25):
+        population = optimiser.ask()
+        assert len(population) == 12 and optimiser.ask() is population  # asking twice breeds nothing
+        bests.append(float(optimiser.tell(fitness_of(population.params)).max()))
+    assert all(b >= a for a, b in zip(bests, bests[1:], strict=False))  # the elite survives
+    assert bests[-1] > bests[0] + 0.5
+
+
+def test_tell_rejects_a_fitness_of_the_wrong_length_or_before_ask():
+    spec = ESSpec(mu=2)
+    optimiser = ElitistES(_population(4, seed=13), spec, torch.Generator())
+    with pytest.raises(RuntimeError, match="before ask"):
+        optimiser.tell(torch.zeros(4))
+    optimiser.ask()
+    with pytest.raises(ValueError, match=r"\[4\]"):
+        optimiser.tell(torch.zeros(3))
+    with pytest.raises(ValueError, match=r"\[4\]"):
+        optimiser.tell(torch.zeros(4, 1))
 
 
 def test_nonfinite_individuals_are_never_selected():
-    spec = ESSpec(mu=2, generations=1)
+    spec = ESSpec(mu=2)
     population = _population(4, seed=12)
     population.params["t0"][3, 0] = float("nan")
-    (_, _, fitness), = evolve(population, lambda params: torch.full((4,), 100.0), spec, torch.Generator())
-    assert fitness.tolist() == [100.0, 100.0, 100.0, -np.inf]
+    optimiser = ElitistES(population, spec, torch.Generator())
+    optimiser.ask()
+    assert optimiser.tell(np.full(4, 100.0)).tolist() == [100.0, 100.0, 100.0, -np.inf]
+    assert optimiser.finite.tolist() == [True, True, True, False]
+    population.params["t1"][:3, 0] = float("inf")
+    with pytest.raises(records.TrainingDiverged):
+        ElitistES(population, spec, torch.Generator()).ask()
 
 
 def test_batched_population_episodes_equal_one_by_one():
@@ -183,9 +206,10 @@ def test_train_es_is_deterministic_and_records_every_generation():
     assert [v[records.VALIDATION_SCORE] for _, v in logged] == first.curve_scores
     assert len(first.evals) == 3 * 2
     for generation, score in zip(first.curve_steps, first.curve_scores, strict=True):
-        rows = [row for row in first.evals if row[0] == generation]
-        assert np.mean([row[3] for row in rows]) == score
-    assert first.best_state.keys() == first.state.keys()
+        rows = [row for row in first.evals if row.step == generation]
+        assert [row.episode for row in rows] == [0, 1]
+        assert np.mean([row.score for row in rows]) == score  # the best individual's episodes
+    assert first.best_state is first.state and first.state.keys() == _fresh_state(0).keys()
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ncactl.envs import ENV_INFO
+from ncactl.env_facts import ENV_INFO
 from ncactl.nca import (
     NCA,
     LatticePool,

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 import yaml
 
 from ncactl import pretrain_success
-from ncactl.pretrain import build_nca
+from ncactl.nca import build_nca
 from ncactl.pretrain_success import judge, measure, record_measures
 from ncactl.protocol import Job, PretrainingFailed, gate
 from ncactl.seeding import attempt_seed

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from ncactl.envs import ENV_INFO
+from ncactl.env_facts import ENV_INFO
 from ncactl.nca import io_cells, parameter_count
 from ncactl.specs import (
     DDQNSpec,

@@ -1,7 +1,7 @@
 """The report: tables, figures and REPORT.md from the result store's DataFrames.
 
 Reads only DataFrames (built from Parquet by the store); never imports torch or any other
-ncactl module.
+ncactl module but the torch-free ``ncactl.env_facts`` (score thresholds and units).
 """
 
 from ncactl.report.document import write_report

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pandas as pd
 
+from ncactl.env_facts import ENV_INFO
 from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves
-from ncactl.report.paper import THRESHOLDS, paper_note
+from ncactl.report.paper import paper_note
 from ncactl.report.tables import (
     PAPER_NOTE,
     TABLE_NOTE,
@@ -30,10 +31,7 @@ from ncactl.report.tables import (
 __all__ = ["write_report"]
 
 _XLABELS = {"ddqn": "optimisation step", "es": "generation"}
-_YLABELS = {
-    "CartPole-v1": "validation score (steps balanced)",
-    "LunarLander-v3": "validation score (episode return)",
-}
+_SCORE_WORDS = {"steps": "steps balanced", "return": "episode return"}  # EnvInfo.score
 _ROMAN = re.compile(r"[IVXLC]+")
 
 
@@ -228,6 +226,8 @@ def _experiment_section(
     lines += _paper_notes(runs, variants)
 
     env = _single(runs, "env")
+    facts = ENV_INFO.get(env)
+    thresholds = (facts.success_low, facts.success_high) if facts else None
     controls = sorted(runs["control"].dropna().unique()) if "control" in runs else []
     xlabel = (
         " / ".join(f"{_XLABELS.get(c, 'step')} ({c.upper()})" for c in controls)
@@ -242,14 +242,13 @@ def _experiment_section(
         title=f"{label}: {title}",
         stage=validation_stage,
         xlabel=xlabel,
-        ylabel=_YLABELS.get(env, "validation score"),
-        thresholds=THRESHOLDS.get(env),
+        ylabel=f"validation score ({_SCORE_WORDS[facts.score]})" if facts else "validation score",
+        thresholds=thresholds,
         n_boot=n_boot,
         seed=seed,
     )
     if figure is None:
         return lines + [f"No validation points stored for experiment `{name}`.", ""]
-    thresholds = THRESHOLDS.get(env)
     lines += [
         f"![{label} validation curves](figures/{figure.name})",
         "",

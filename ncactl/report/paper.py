@@ -1,4 +1,4 @@
-"""The thesis's published numbers (Tables I-V) and score thresholds (docs/method.md section 7).
+"""The thesis's published numbers (Tables I-V); its score thresholds are ``ncactl.env_facts``'s.
 
 Printed beside the reproduction's numbers in every table; never used to compute anything.
 """
@@ -7,16 +7,9 @@ from __future__ import annotations
 
 from typing import Final
 
-__all__ = ["LUNARLANDER_NOTES", "PAPER_ROWS", "THRESHOLDS", "paper_note", "paper_row"]
+from ncactl.env_facts import CARTPOLE, LUNARLANDER
 
-CARTPOLE: Final = "CartPole-v1"
-LUNARLANDER: Final = "LunarLander-v3"
-
-# env -> (training-propensity threshold, policy-success threshold) on the validation score.
-THRESHOLDS: Final[dict[str, tuple[float, float]]] = {
-    CARTPOLE: (150.0, 500.0),
-    LUNARLANDER: (100.0, 200.0),
-}
+__all__ = ["LUNARLANDER_NOTES", "PAPER_ROWS", "paper_note", "paper_row"]
 
 # (arch, pretrain, control, env) -> the thesis's row; all CartPole, ten runs each.
 PAPER_ROWS: Final[dict[tuple[str, str, str, str], dict]] = {

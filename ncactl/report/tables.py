@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ncactl.env_facts import CARTPOLE, ENV_INFO, LUNARLANDER
 from ncactl.report.paper import paper_row
 from ncactl.report.stats import bootstrap_ci, iqm, percent
 
@@ -69,13 +70,14 @@ _FORMATS = {
     "paper std": "{:.0f}",
 }
 
+_CARTPOLE, _LUNAR = ENV_INFO[CARTPOLE], ENV_INFO[LUNARLANDER]
 TABLE_NOTE = (
     "runs: done / expected. Metrics over done runs only. propensity %: runs whose validation "
-    "score ever exceeded 150 (LunarLander 100); success %: runs that exceeded 500 (LunarLander: "
-    "held above 200). average: each run's mean validation score over its whole training curve, "
-    "averaged over runs; std: sample standard deviation (ddof=1) of those per-run means; IQM: "
-    "interquartile mean of the per-run means; CI low/high: 95% percentile bootstrap interval of "
-    "the average, resampling runs ({n_boot} resamples, seed {seed})."
+    f"score ever exceeded {_CARTPOLE.success_low:g} (LunarLander {_LUNAR.success_low:g}); success %: runs that "
+    f"exceeded {_CARTPOLE.success_high:g} (LunarLander: held above {_LUNAR.success_high:g}). average: each run's "
+    "mean validation score over its whole training curve, averaged over runs; std: sample standard deviation "
+    "(ddof=1) of those per-run means; IQM: interquartile mean of the per-run means; CI low/high: 95% "
+    "percentile bootstrap interval of the average, resampling runs ({n_boot} resamples, seed {seed})."
 )
 PAPER_NOTE = " paper columns: the thesis's table ('-' where it gives no number)."
 
