@@ -19,7 +19,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from ncactl.env_facts import CARTPOLE, ENV_INFO
+from ncactl.env_facts import CARTPOLE, DEFAULT_MAX_STEPS, ENV_INFO
 from ncactl.layout import io_layout
 
 
@@ -58,7 +58,7 @@ class EnvSpec(Spec):
     id: Literal[tuple(ENV_INFO)] = Field(  # the supported ids, written once in env_facts
         CARTPOLE, description="gymnasium environment id (ContextualBandit-v0: ncactl's one-step sanity "
                                    "task, reward 1 for action [obs_0 > 0])")
-    max_steps: int = Field(2000, ge=1, description="episode step cap (the paper: 2000)")
+    max_steps: int = Field(DEFAULT_MAX_STEPS, ge=1, description="episode step cap (the paper: 2000)")
 
 
 class NCASpec(Spec):

@@ -27,7 +27,7 @@ def gen(seed: int) -> torch.Generator:
 
 def fresh_state(spec, seed: int = 0) -> dict[str, torch.Tensor]:
     nca = NCA(spec.nca, 4, 2, gen(seed))
-    return {k: v.detach().clone() for k, v in nca.params.items()}
+    return nca.snapshot()
 
 
 def inputs(spec, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -155,7 +155,7 @@ def test_loop_logs_and_validates_on_schedule(tiny_spec):
 def test_lunarlander_runs_with_returns_as_scores(make_spec):
     spec = make_spec({"env": {"id": "LunarLander-v3"}, "nca": {"height": 8, "width": 8},
                       "ddqn": {"env_pool": 2, "steps": 3}})
-    start = {k: v.detach().clone() for k, v in NCA(spec.nca, 8, 4, gen(0)).params.items()}
+    start = NCA(spec.nca, 8, 4, gen(0)).snapshot()
     result = train_ddqn(spec, 0, start)
     assert result.curve_steps == [3]
     scores = [e.score for e in result.evals]
@@ -234,7 +234,7 @@ def test_absurd_learning_rate_raises_training_diverged(make_spec, lr):
 
 def test_nan_in_the_initial_state_raises_training_diverged(make_spec, arch):
     spec = make_spec({"nca": arch})
-    state = {k: v.detach().clone() for k, v in NCA(spec.nca, 4, 2, gen(0)).params.items()}
+    state = NCA(spec.nca, 4, 2, gen(0)).snapshot()
     name = "readout_b" if arch["post_process"] else "update_b"
     state[name][0] = float("nan")
     with pytest.raises(records.TrainingDiverged):

@@ -29,7 +29,7 @@ def bandit_spec(overrides: dict) -> RunSpec:
 
 
 def fresh(spec: RunSpec, seed: int = 0) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in NCA(spec.nca, 4, 2, torch.Generator().manual_seed(seed)).params.items()}
+    return NCA(spec.nca, 4, 2, torch.Generator().manual_seed(seed)).snapshot()
 
 
 def greedy_accuracy(spec: RunSpec, state: dict, n: int = 512) -> float:

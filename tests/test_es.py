@@ -45,10 +45,6 @@ def _random_nca(seed: int, spec: NCASpec = TINY_NCA) -> NCA:
     return nca
 
 
-def _state(nca: NCA) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in nca.params.items()}
-
-
 def test_truncation_select_keeps_the_best_with_stable_ties():
     fitness = torch.tensor([1.0, 5.0, 3.0, 5.0, float("nan"), 3.0])
     assert truncation_select(fitness, 4).tolist() == [1, 3, 2, 5]
@@ -171,7 +167,7 @@ def test_batched_population_episodes_equal_one_by_one():
     # An episode's lattice and fire masks come from its env seed's stream: member k of a population
     # and the same NCA alone meet the same draws.
     ncas = [_random_nca(seed, TINY_NCA) for seed in (20, 21, 22)]
-    population = stack_params([_state(n) for n in ncas])
+    population = stack_params([n.snapshot() for n in ncas])
     behaviours = set()
     for env_seed in (3, 4):
         batched = run_episodes(population, ncas[0], "CartPole-v1", np.full((1, 3), env_seed), 200)
@@ -189,7 +185,7 @@ def _tiny_run(generations: int, max_steps: int, **es) -> RunSpec:
 
 
 def _fresh_state(seed: int) -> dict[str, torch.Tensor]:
-    return _state(NCA(TINY_NCA, 4, 2, torch.Generator().manual_seed(seed)))
+    return NCA(TINY_NCA, 4, 2, torch.Generator().manual_seed(seed)).snapshot()
 
 
 def test_train_es_is_deterministic_and_records_every_generation():

@@ -328,7 +328,7 @@ def test_a_nan_lattice_is_replaced_and_counted_in_the_metrics(monkeypatch, make_
     import torch
 
     from ncactl import ddqn
-    from ncactl.pretrain import build_nca
+    from ncactl.nca import build_nca
 
     spec = make_spec()
     real, calls = ddqn.run_env_step, {"n": 0}
@@ -343,7 +343,7 @@ def test_a_nan_lattice_is_replaced_and_counted_in_the_metrics(monkeypatch, make_
 
     monkeypatch.setattr(ddqn, "run_env_step", poisoned)
     records: dict[str, float] = {}
-    state = {k: v.detach() for k, v in build_nca(spec, 0).params.items()}
+    state = build_nca(spec, 0).snapshot()
     result = ddqn.train_ddqn(spec, 0, state, log=lambda step, values: records.update(values))
     assert result.nonfinite_replaced == 2
     assert records["train/nonfinite_lattices"] == 2.0
