@@ -250,7 +250,35 @@ def make_batched_env(
     return BatchedGymEnv(env_id, n, max_steps)
 
 
-class BatchedCartPole:
+class _Episodes:
+    """The per-episode bookkeeping of both batched envs: ``alive``, ``terminated``, ``length``,
+    ``score`` [n] (see ``BatchedEnv``)."""
+
+    def __init__(self, n: int, max_steps: int) -> None:
+        self.n = n
+        self.max_steps = max_steps
+        self.alive = np.zeros(n, dtype=bool)
+        self.terminated = np.zeros(n, dtype=bool)
+        self.length = np.zeros(n, dtype=np.int64)
+        self.score = np.zeros(n, dtype=np.float64)
+
+    def _begin(self, seeds: list[int] | np.ndarray) -> list[int]:
+        """Check that there is one seed per episode and start every episode at step 0.
+
+        Returns:
+            the seeds as ints [n].
+        """
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.n:
+            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
+        self.alive[:] = True
+        self.terminated[:] = False
+        self.length[:] = 0
+        self.score[:] = 0.0
+        return seeds
+
+
+class BatchedCartPole(_Episodes):
     """CartPole-v1 for ``n`` episodes in numpy; bitwise equal to gymnasium's ``CartPoleEnv``.
 
     The step repeats ``CartPoleEnv.step``'s expressions in the same order on float64 arrays
@@ -260,8 +288,7 @@ class BatchedCartPole:
     """
 
     def __init__(self, n: int, max_steps: int = DEFAULT_MAX_STEPS) -> None:
-        self.n = n
-        self.max_steps = max_steps
+        super().__init__(n, max_steps)
         ref = CartPoleEnv()
         if ref.kinematics_integrator != "euler":
             raise ValueError("BatchedCartPole implements the Euler integrator only")
@@ -276,22 +303,11 @@ class BatchedCartPole:
         self._x_threshold = ref.x_threshold
         ref.close()
         self._state = np.zeros((4, n), dtype=np.float64)  # rows: x, x_dot, theta, theta_dot
-        self.alive = np.zeros(n, dtype=bool)
-        self.terminated = np.zeros(n, dtype=bool)
-        self.length = np.zeros(n, dtype=np.int64)
-        self.score = np.zeros(n, dtype=np.float64)
 
     def reset(self, seeds: list[int] | np.ndarray) -> np.ndarray:
         """Reset episode i with ``seeds[i]``; returns obs float32 [n, 4]."""
-        seeds = [int(s) for s in seeds]
-        if len(seeds) != self.n:
-            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
-        for i, seed in enumerate(seeds):
+        for i, seed in enumerate(self._begin(seeds)):
             self._state[:, i] = seeding.np_random(seed)[0].uniform(-0.05, 0.05, size=(4,))
-        self.alive[:] = True
-        self.terminated[:] = False
-        self.length[:] = 0
-        self.score[:] = 0.0
         return self._state.T.astype(np.float32)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -339,7 +355,7 @@ class BatchedCartPole:
         """Nothing to release (kept for the ``BatchedEnv`` interface)."""
 
 
-class BatchedGymEnv:
+class BatchedGymEnv(_Episodes):
     """``n`` gymnasium envs stepped in a loop; finished ones are frozen (no autoreset).
 
     Works for any supported id; used for LunarLander, whose Box2D state cannot be batched.
@@ -347,28 +363,15 @@ class BatchedGymEnv:
     """
 
     def __init__(self, env_id: str, n: int, max_steps: int = DEFAULT_MAX_STEPS) -> None:
-        info = env_info(env_id)
+        super().__init__(n, max_steps)
         self.env_id = env_id
-        self.n = n
-        self.max_steps = max_steps
         self._envs = [make_env(env_id, max_steps) for _ in range(n)]
-        self._obs = np.zeros((n, info.obs_dim), dtype=np.float32)
-        self.alive = np.zeros(n, dtype=bool)
-        self.terminated = np.zeros(n, dtype=bool)
-        self.length = np.zeros(n, dtype=np.int64)
-        self.score = np.zeros(n, dtype=np.float64)
+        self._obs = np.zeros((n, env_info(env_id).obs_dim), dtype=np.float32)
 
     def reset(self, seeds: list[int] | np.ndarray) -> np.ndarray:
         """Reset env i with ``seeds[i]``; returns obs float32 [n, obs_dim]."""
-        seeds = [int(s) for s in seeds]
-        if len(seeds) != self.n:
-            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
-        for i, (env, seed) in enumerate(zip(self._envs, seeds, strict=True)):
+        for i, (env, seed) in enumerate(zip(self._envs, self._begin(seeds), strict=True)):
             self._obs[i] = env.reset(seed=seed)[0]
-        self.alive[:] = True
-        self.terminated[:] = False
-        self.length[:] = 0
-        self.score[:] = 0.0
         return self._obs.copy()
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

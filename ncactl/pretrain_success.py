@@ -75,8 +75,7 @@ def measure(params: Params, nca: NCA, spec: PretrainSpec, seed: int) -> dict[str
 
 def measure_state(spec: RunSpec, seed: int, state: dict[str, torch.Tensor]) -> dict[str, float]:
     """:func:`measure` of stored weights (a pre-training's ``state``) of the run spec's NCA."""
-    nca = build_nca(spec, seed)
-    nca.params.load_state_dict(state)
+    nca = build_nca(spec, seed, state)
     return measure(nca.stacked(), nca, spec.pretrain, seed)
 
 
