@@ -86,7 +86,7 @@ class Learner:
         return float(td_loss.detach())
 
     def weights(self) -> dict[str, Tensor]:
-        return {k: v.detach().clone() for k, v in self.policy.params.items()}
+        return self.policy.snapshot()
 
 
 def equality(spec: RunSpec, steps: int = 2) -> dict:

@@ -35,7 +35,7 @@ def population(spec: NCASpec, members: int, generator: torch.Generator) -> tuple
     for name, value in module.params.items():
         scale = 0.2 if name.startswith(("update_", "readout_")) else 0.05
         params[name] = value.detach().unsqueeze(0) + scale * torch.randn(members, *value.shape, generator=generator)
-    start = es.initial_population({k: v.detach() for k, v in module.params.items()}, members, ESSpec())
+    start = es.initial_population(module.snapshot(), members, ESSpec())
     return module, es.Population(params, start.sigma, start.p)
 
 
