@@ -10,6 +10,7 @@ from ncactl.nca import (
     NCA,
     LatticePool,
     bound_penalty,
+    build_nca,
     flat_index,
     io_cells,
     parameter_count,
@@ -306,6 +307,31 @@ def test_pool_never_takes_back_nan_or_inf(make_spec):
     assert pool.put_back(index, x) == 2
     assert pool.nonfinite_replaced == 5
     assert torch.isfinite(pool.lattices).all()
+
+
+# ----------------------------------------------------------------------------- a run's network
+
+@pytest.mark.parametrize(("env_id", "network"), [("CartPole-v1", "nca"), ("LunarLander-v3", "nca"),
+                                                 ("LunarLander-v3", "mlp")])
+def test_build_nca_sizes_the_network_for_its_environment_and_loads_a_state(make_spec, env_id, network):
+    spec = make_spec({"env": {"id": env_id}, "nca": {"height": 8, "width": 8, "network": network},
+                      "pretrain": {"method": "none" if network == "mlp" else "standard"}})
+    a, again, other = build_nca(spec, 3), build_nca(spec, 3), build_nca(spec, 4)
+    assert (a.n_obs, a.n_actions) == (ENV_INFO[env_id].obs_dim, ENV_INFO[env_id].n_actions)
+    assert all(torch.equal(v, again.params[k]) for k, v in a.params.items())  # the seed's init stream
+    assert any(not torch.equal(v, other.params[k]) for k, v in a.params.items())
+    loaded = build_nca(spec, 3, other.snapshot())
+    assert all(torch.equal(v, other.params[k]) for k, v in loaded.params.items())
+
+
+def test_snapshot_is_a_detached_copy(tiny_spec):
+    nca = build_nca(tiny_spec, 0)
+    snapshot = nca.snapshot()
+    assert snapshot.keys() == nca.params.keys() and not any(v.requires_grad for v in snapshot.values())
+    with torch.no_grad():
+        for param in nca.params.values():
+            param.add_(1.0)
+    assert all(torch.equal(snapshot[k] + 1.0, v.detach()) for k, v in nca.params.items())
 
 
 # ----------------------------------------------------------------------------- I/O cells
