@@ -232,6 +232,7 @@ class ElitistES:
 
     def __init__(self, population: Population, spec: ESSpec, generator: torch.Generator) -> None:
         self.population, self.spec, self.generator = population, spec, generator
+        self.generation = 0  # of ``population``: 0 = the given one
         self.finite: Tensor | None = None  # bool [P] of the asked population
         self.fitness: Tensor | None = None  # float64 [P] told for it
 
@@ -243,10 +244,10 @@ class ElitistES:
         """
         if self.fitness is not None:
             self.population = next_generation(self.population, self.fitness, self.spec, self.generator)
-            self.fitness = None
+            self.generation, self.fitness = self.generation + 1, None
         self.finite = finite_individuals(self.population)
         if not self.finite.any():
-            raise records.TrainingDiverged("every ES individual is non-finite")
+            raise records.TrainingDiverged(f"every ES individual is non-finite at generation {self.generation}")
         return self.population
 
     def tell(self, fitness: Tensor | np.ndarray) -> Tensor:

@@ -133,6 +133,7 @@ def test_ask_tell_by_hand_improves_a_quadratic_and_never_loses_the_best():
     for _ in range(25):
         population = optimiser.ask()
         assert len(population) == 12 and optimiser.ask() is population  # asking twice breeds nothing
+        assert optimiser.generation == len(bests)
         bests.append(float(optimiser.tell(fitness_of(population.params)).max()))
     assert all(b >= a for a, b in zip(bests, bests[1:], strict=False))  # the elite survives
     assert bests[-1] > bests[0] + 0.5
@@ -159,7 +160,7 @@ def test_nonfinite_individuals_are_never_selected():
     assert optimiser.tell(np.full(4, 100.0)).tolist() == [100.0, 100.0, 100.0, -np.inf]
     assert optimiser.finite.tolist() == [True, True, True, False]
     population.params["t1"][:3, 0] = float("inf")
-    with pytest.raises(records.TrainingDiverged):
+    with pytest.raises(records.TrainingDiverged, match="at generation 0"):
         ElitistES(population, spec, torch.Generator()).ask()
 
 
