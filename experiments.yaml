@@ -45,6 +45,8 @@ defaults:
                                  # batch 128, tau 0.1: curve mean 758 (every seed's max 2000) vs 345 with the environment's +1 per step, which
                                  # makes Q climb to ~100 by bootstrapping with an action gap ~1% of it (docs/training-loop.md)
     next_lattice: same           # docs/method.md eq. 8: s' is evaluated on the L_i that evaluated s
+    lattice_regime: acting       # docs/method.md section 4: only the acting lattices go back to the pool (the thesis's listing);
+                                 # on ContextualBandit-v0 a tiny NCA reaches 0.97 / 0.92 greedy accuracy with it, 0.49 / 0.50 with pool
   es:
     generations: 50              # paper: 50 generations (x3 on LunarLander)
     mu: 20                       # ours: docs/feasibility.md: mu 20 / sigma 0.2 moved, mu 10 / sigma 0.05 did not
@@ -92,7 +94,7 @@ variants:
   implicit-gamma0.95: {<<: *implicit, ddqn: {gamma: 0.95}}
   implicit-batch32: {<<: *implicit, ddqn: {batch: 32}}
   implicit-tau0.01: {<<: *implicit, ddqn: {tau: 0.01}}
-  implicit-acting: {<<: *implicit, ddqn: {lattice_regime: acting}}
+  implicit-pool: {<<: *implicit, ddqn: {lattice_regime: pool}}   # CODE_VERSION 0.2.0-0.3.0: the learning lattices written back too
   implicit-persistent: {<<: *implicit, ddqn: {lattice_regime: persistent, next_lattice: after}}
   implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
   implicit-q-scale5: {<<: *implicit, nca: {q_scale: 5.0}}
@@ -142,7 +144,7 @@ experiments:
     title: the loop's open settings one at a time around the defaults (DDQN, CartPole; mlp control and new + implicit)
     variants: [mlp, mlp-reward-env, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
-               implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-acting, implicit-persistent,
+               implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
                implicit-lattices1, implicit-q-scale5, implicit-dueling]
     baselines: [mlp, implicit]
     overrides:

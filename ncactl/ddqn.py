@@ -18,12 +18,12 @@ One loop, read top to bottom. Per optimisation step:
    averaging (tau) of the target network after every step;
 3. validate every V steps: greedy, fresh resets, fresh lattices, up to max_steps.
 
-Which lattices act and learn is the option ``lattice_regime`` (ours; the thesis's listing is
-``acting``):
+Which lattices act and learn is the option ``lattice_regime`` (docs/method.md section 4):
 
-- ``pool`` (CODE_VERSION 0.2.0): acting lattices live K steps and go back to the pool; the B*N
-  learning lattices, driven by unrelated replay observations, are written back too;
-- ``acting``: as ``pool``, but only the acting lattices are written back;
+- ``acting`` (default; the method and the thesis's listing): acting lattices live K steps and go
+  back to the pool; the B*N learning lattices are not written back;
+- ``pool`` (CODE_VERSION 0.2.0-0.3.0): as ``acting``, but the learning lattices, driven by
+  unrelated replay observations, are written back too;
 - ``persistent``: each environment-pool slot keeps one lattice for its whole episode (a fresh one
   after a reset), so acting sees a coherent history as validation does; each transition stores the
   lattice that preceded its observation, learning evaluates ``Q(s, a, L_s)`` on it plus N-1 pool

@@ -199,10 +199,10 @@ class DDQNSpec(Spec):
         "same", description="lattices that evaluate s' in eq. 8: same (docs/method.md, the paper's listing: the L_i "
                             "that evaluated s) or after (the L_i after processing s: the recurrent Bellman backup)")
     lattice_regime: Literal["pool", "acting", "persistent"] = Field(
-        "pool", json_schema_extra=ADDED,
-        description="which lattices act and learn (ours; docs/method.md section 4): pool = acting and learning lattices "
-                    "are drawn from and written back to the pool (CODE_VERSION 0.2.0); acting = only the acting "
-                    "lattices are written back (the thesis's listing); persistent = each environment-pool slot "
+        "acting",
+        description="which lattices act and learn (docs/method.md section 4): acting = only the acting lattices are "
+                    "written back to the pool (the method and the thesis's listing; default from CODE_VERSION 0.4.0); "
+                    "pool = the learning lattices are written back too (CODE_VERSION 0.2.0-0.3.0); persistent = each environment-pool slot "
                     "keeps one lattice through its episode, stored with every transition, and learning evaluates "
                     "Q(s, a, L_s) on that lattice plus lattices - 1 pool configurations (the pool holds acting lattices)")
     learning_starts: int = Field(

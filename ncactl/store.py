@@ -43,11 +43,13 @@ import pyarrow.parquet as pq
 
 from ncactl.specs import GATE_FIELDS, READOUT_FIELDS, RunSpec, spec_hash
 
-CODE_VERSION = "0.3.0"
+CODE_VERSION = "0.4.0"
 """Bumped whenever a change alters results; part of every run id (not the git commit, so
 unrelated commits do not invalidate finished runs; the commit is recorded in the manifest).
 0.3.0: every evaluation episode draws its lattice, fire masks and conditions from its own
-seed's stream (validation curves, ES fitness and evaluations changed). ``tests/test_golden.py``
+seed's stream (validation curves, ES fitness and evaluations changed). 0.4.0: DDQN's default
+lattice regime is the method's ``acting`` (``pool`` wrote the learning lattices back too), and the
+stored final lattice draws from its own stream. ``tests/test_golden.py``
 fails when the numbers of a tiny run change while this stays the same."""
 
 PRETRAIN_CODE_VERSION = "0.2.0"
