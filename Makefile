@@ -8,7 +8,7 @@ SCALE  ?= full
 RESULTS ?= $(if $(filter smoke,$(SCALE)),results-smoke,results)
 WORKERS ?= 2
 # the report goes where `ncactl report` puts it: <results>/report at scale full,
-# <results>/scales/<scale>/report at any other (ncactl/report_command.py, report_folder)
+# <results>/scales/<scale>/report at any other (ncactl/store.py, Store.report_folder)
 STAMP  := $(VENV)/.installed
 # PORTABLE=1: MKL and oneDNN run their AVX2 code paths (ncactl/machine.py PORTABLE_KERNELS), which
 # gave the same bytes with ATen's AVX2 and AVX-512 kernels: reproducible on any x86-64 CPU with

@@ -7,9 +7,13 @@ Exit status: 0 success; 2 a usage or spec error (one message, no traceback); 1 a
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import os
 import sys
+import typing
 import warnings
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -21,6 +25,8 @@ from rich.console import Console  # noqa: E402
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from ncactl.interrupts import EXIT_STATUS, Interrupted  # noqa: E402
+from ncactl.options import Backend, Device, OptionsError, ProtocolOptions, Weights  # noqa: E402
 from ncactl.specs import SpecError, load_experiments  # noqa: E402
 from ncactl.store import FULL_SCALE, Store, StoreError, scale_suffix  # noqa: E402
 
@@ -33,21 +39,6 @@ criticality_app = typer.Typer(no_args_is_help=True, context_settings=HELP, help=
 app.add_typer(criticality_app, name="criticality")
 console = Console(stderr=True)
 
-
-
-class Backend(StrEnum):
-    local = "local"
-    ray = "ray"
-
-
-class Device(StrEnum):
-    cpu = "cpu"
-    cuda = "cuda"
-
-
-class Weights(StrEnum):
-    final = "final"
-    best = "best"
 
 
 class EvalWeights(StrEnum):
@@ -136,66 +127,106 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, scale: str, seeds: int | None,
-              seed: int | None, workers: int, backend: str, ray_address: str | None, force: bool, quiet: bool,
-              mlflow_uri: str | None, no_mlflow: bool, skip_failed: bool = False, stage: str | None = None,
-              variants: list[str] | None = None, device: str = "cpu") -> None:
-    """Expand, run and summarise jobs; exit 1 when any failed, 130 when a signal stopped them."""
-    from ncactl import protocol
-    from ncactl.interrupts import EXIT_STATUS, Interrupted
+PROTOCOL_OPTIONS = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=kind)
+                    for name, kind, default in (
+                        ("seeds", SeedsOpt, None), ("seed", SeedOpt, None), ("scale", ScaleOpt, FULL_SCALE),
+                        ("experiments", ExperimentsOpt, Path("experiments.yaml")), ("results", ResultsOpt, Path("results")),
+                        ("workers", WorkersOpt, 1), ("backend", BackendOpt, Backend.local), ("ray_address", RayOpt, None),
+                        ("force", ForceOpt, False), ("quiet", QuietOpt, False), ("mlflow_uri", MlflowOpt, None),
+                        ("no_mlflow", NoMirrorOpt, False), ("variant", VariantOpt, None),
+                        ("skip_failed", SkipFailedOpt, False), ("device", DeviceOpt, Device.cpu))]
+"""The options every protocol command shares, in the order its help lists them."""
 
-    if seeds is not None and seed is not None:
-        fail("give --seeds or --seed, not both")
-    device = Device(device).value
-    if device == "cuda":
-        import torch
 
-        if not torch.cuda.is_available():
-            fail("--device cuda: no CUDA GPU is available on this machine (torch.cuda.is_available() is False)")
-    backend = Backend(backend).value
+def protocol_command(*, without: tuple[str, ...] = ()) -> Callable:
+    """Give a protocol command the shared options (:data:`PROTOCOL_OPTIONS`, less ``without``).
+
+    The command declares its own arguments and ``experiments: Path, options: ProtocolOptions``;
+    Typer sees its own arguments followed by the shared options, and the command receives the
+    shared ones parsed into one :class:`~ncactl.options.ProtocolOptions`.
+    """
+    shared = [p for p in PROTOCOL_OPTIONS if p.name not in without]
+
+    def decorate(command: Callable) -> Callable:
+        hints = typing.get_type_hints(command, include_extras=True)
+        own = [p.replace(annotation=hints[p.name]) for p in inspect.signature(command).parameters.values()
+               if p.name not in ("experiments", "options")]
+
+        @functools.wraps(command)
+        def wrapper(**values) -> None:
+            given = {p.name: values.pop(p.name) for p in shared}
+            experiments, variant, no_mlflow = given.pop("experiments"), given.pop("variant", None), given.pop("no_mlflow")
+            try:
+                options = ProtocolOptions(**given, variants=tuple(variant) if variant else None, mirror=not no_mlflow)
+            except OptionsError as error:
+                fail(str(error))
+            command(**values, experiments=experiments, options=options)
+
+        wrapper.__signature__ = inspect.Signature([*own, *shared])
+        wrapper.__annotations__ = {p.name: p.annotation for p in [*own, *shared]}
+        return wrapper
+
+    return decorate
+
+
+class ProtocolDisplay:
+    """The progress bars and lines of a protocol command (nothing shown with ``--quiet`` or off a
+    terminal); its methods are :func:`ncactl.protocol.run_protocol`'s callbacks."""
+
+    def __init__(self, options: ProtocolOptions):
+        self.options = options
+        self.bar: Progress | None = None
+        self.counts = {"done": 0, "reused": 0, "failed": 0, "skipped": 0, "busy": 0}
+
+    def start(self, jobs: list) -> None:
+        self.total = len(jobs)
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                            console=console, disable=self.options.quiet or not console.is_terminal)
+        self.bar.start()
+        self.overall = self.bar.add_task(f"{self.total} jobs", total=self.total)
+        self.current = self.bar.add_task("current job", total=1,
+                                         visible=self.options.workers == 1 and self.options.backend == Backend.local)
+
+    def outcome(self, outcome) -> None:
+        self.counts[outcome.status] += 1
+        label = ", ".join(f"{v} {k}" for k, v in self.counts.items() if v)
+        self.bar.update(self.overall, advance=1, description=f"{self.total} jobs ({label})")
+        if outcome.status == "failed":
+            console.print(f"[red]failed[/] {outcome.job}: {outcome.reason}")
+        elif not self.options.quiet and outcome.status == "done":
+            console.print(f"[green]done[/] {outcome.job} in {outcome.wall_s:.1f} s")
+
+    def progress(self, done: int, total: int) -> None:
+        self.bar.update(self.current, completed=done, total=total)
+
+    def stop(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None
+
+
+def run_protocol(names: list[str], experiments: Path, options: ProtocolOptions, stage: str | None = None) -> None:
+    """:func:`ncactl.protocol.run_protocol` with a progress display, the MLflow mirror after it and
+    a summary; exit 2 when it cannot start, 1 when any job failed, 130 when a signal stopped it."""
+    from ncactl import protocol  # imports torch: 1-2 s that `ncactl --help` need not pay
+
+    display = ProtocolDisplay(options)
     try:
-        specs = load_experiments(experiments)
-        jobs = protocol.expand(specs, experiment_names, scale=scale, seeds=seeds, seed=seed, variants=variants)
-        if stage == "pretrain":
-            jobs = [dataclasses.replace(job, cache_only=job.spec.stage == "train") for job in jobs]
-        jobs = [dataclasses.replace(job, device=device) for job in jobs]
-        store = Store(results, scale)
-        store.ensure_writable()
-    except (SpecError, StoreError) as error:
+        summary = protocol.run_protocol(experiments, names, options, stage, on_start=display.start,
+                                        on_outcome=display.outcome, progress=display.progress)
+    except (SpecError, StoreError, RuntimeError) as error:
+        display.stop()
         fail(str(error))
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, disable=quiet or not console.is_terminal) as bar:
-        overall = bar.add_task(f"{len(jobs)} jobs", total=len(jobs))
-        current = bar.add_task("current job", total=1, visible=workers == 1 and backend == "local")
-        counts = {"done": 0, "reused": 0, "failed": 0, "skipped": 0, "busy": 0}
-
-        def on_outcome(outcome) -> None:
-            counts[outcome.status] += 1
-            label = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
-            bar.update(overall, advance=1, description=f"{len(jobs)} jobs ({label})")
-            if outcome.status == "failed":
-                console.print(f"[red]failed[/] {outcome.job}: {outcome.reason}")
-            elif not quiet and outcome.status == "done":
-                console.print(f"[green]done[/] {outcome.job} in {outcome.wall_s:.1f} s")
-
-        def on_progress(done: int, total: int) -> None:
-            bar.update(current, completed=done, total=total)
-
-        try:
-            summary = protocol.run_jobs(jobs, store, workers=workers, backend=backend, ray_address=ray_address,
-                                        force=force, skip_failed=skip_failed, on_outcome=on_outcome,
-                                        progress=on_progress)
-        except (StoreError, RuntimeError) as error:
-            fail(str(error))
-        except Interrupted as stop:
-            bar.stop()
-            console.print(f"interrupted: {stop.done} done, {stop.not_started} not started ({stop}: nothing "
-                          f"is stored for the jobs in flight; the same command runs the {stop.not_started})",
-                          soft_wrap=True, highlight=False)
-            raise typer.Exit(EXIT_STATUS) from None
-    if not no_mlflow:
-        mirror(store, mlflow_uri, quiet)
-    console.print(f"{', '.join(experiment_names)}{scale_suffix(scale)}: "
+    except Interrupted as stop:
+        display.stop()
+        console.print(f"interrupted: {stop.done} done, {stop.not_started} not started ({stop}: nothing "
+                      f"is stored for the jobs in flight; the same command runs the {stop.not_started})",
+                      soft_wrap=True, highlight=False)
+        raise typer.Exit(EXIT_STATUS) from None
+    display.stop()
+    if options.mirror:
+        mirror(Store(options.results, options.scale), options.mlflow_uri, options.quiet)
+    console.print(f"{', '.join(names)}{scale_suffix(options.scale)}: "
                   f"{summary.count('done')} done, {summary.count('reused')} reused, {summary.count('skipped')} already done, "
                   f"{summary.count('busy')} held by another process, {summary.count('failed')} failed",
                   soft_wrap=True, highlight=False)
@@ -206,13 +237,9 @@ def _protocol(experiment_names: list[str], *, experiments: Path, results: Path, 
 
 
 @app.command()
+@protocol_command()
 def pretrain(experiment: Annotated[str, typer.Argument(help=f"experiment name in experiments.yaml: {experiment_names() or 'e.g. pretraining'}")],
-             seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
-             experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-             workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
-             force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-             no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False,
-             device: DeviceOpt = Device.cpu) -> None:
+             experiments: Path, options: ProtocolOptions) -> None:
     """Pre-train every variant of EXPERIMENT (standard / implicit / explicit, docs/method.md section 3).
 
     Weights are cached by a content hash, so `ncactl train` reuses them. For a train experiment
@@ -220,20 +247,13 @@ def pretrain(experiment: Annotated[str, typer.Argument(help=f"experiment name in
     Examples: `ncactl pretrain pretraining --seeds 2 --scale smoke`,
     `ncactl pretrain lunarlander --variant es --seed 9`.
     """
-    _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
-              workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, stage="pretrain", variants=variant,
-              device=device)
+    run_protocol([experiment], experiments, options, stage="pretrain")
 
 
 @app.command()
+@protocol_command()
 def train(experiment: Annotated[str, typer.Argument(help=f"experiment name in experiments.yaml: {experiment_names() or 'e.g. table3'}")],
-          seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
-          experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-          workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
-          force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-          no_mlflow: NoMirrorOpt = False, variant: VariantOpt = None, skip_failed: SkipFailedOpt = False,
-          device: DeviceOpt = Device.cpu) -> None:
+          experiments: Path, options: ProtocolOptions) -> None:
     """Control-train every variant of EXPERIMENT (DDQN or ES), pre-training first when needed.
 
     Finished jobs are skipped (same run id); `--force` reruns them; jobs stored as failed run
@@ -243,19 +263,14 @@ def train(experiment: Annotated[str, typer.Argument(help=f"experiment name in ex
     its run folder is copied, not trained again. Examples:
     `ncactl train table3 --seeds 10 --workers 2`, `ncactl train table5 --variant es --seed 0`.
     """
-    _protocol([experiment], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
-              workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed, variants=variant, device=device)
+    run_protocol([experiment], experiments, options)
 
 
 @app.command()
+@protocol_command(without=("variant",))
 def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help="the variant without the pre-process")] = False,
            no_post_process: Annotated[bool, typer.Option("--no-post-process", help="the variant without the post-process")] = False,
-           seeds: SeedsOpt = None, seed: SeedOpt = None, scale: ScaleOpt = "full",
-           experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
-           workers: WorkersOpt = 1, backend: BackendOpt = Backend.local, ray_address: RayOpt = None,
-           force: ForceOpt = False, quiet: QuietOpt = False, mlflow_uri: MlflowOpt = None,
-           no_mlflow: NoMirrorOpt = False, skip_failed: SkipFailedOpt = False, device: DeviceOpt = Device.cpu) -> None:
+           *, experiments: Path, options: ProtocolOptions) -> None:
     """The Table II ablation. No switch: all four variants; `--no-post-process`: that variant only.
 
     `--no-pre-process --no-post-process` is the old architecture. Example:
@@ -263,10 +278,7 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
     """
     variant = {(False, False): None, (True, False): "new-no-pre-process",
                (False, True): "new-no-post-process", (True, True): "old"}[(no_pre_process, no_post_process)]
-    _protocol(["table2"], experiments=experiments, results=results, scale=scale, seeds=seeds, seed=seed,
-              workers=workers, backend=backend, ray_address=ray_address, force=force, quiet=quiet,
-              mlflow_uri=mlflow_uri, no_mlflow=no_mlflow, skip_failed=skip_failed,
-              variants=[variant] if variant else None, device=device)
+    run_protocol(["table2"], experiments, dataclasses.replace(options, variants=(variant,) if variant else None))
 
 
 @app.command()
@@ -288,7 +300,7 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
     `ncactl evaluate results/runs/experiment=table3/variant=implicit/seed=3`,
     `ncactl evaluate RUN --weights best --condition damage --episodes 20 --gif run.gif`.
     """
-    from ncactl.evaluation_command import evaluate_run
+    from ncactl.commands.evaluation import evaluate_run
     from ncactl.store import ensure_writable_file
 
     chosen = ["final", "best"] if weights == EvalWeights.both else [weights.value]
@@ -328,7 +340,7 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
     or none has, it exits 2 and names the scales that have runs. Examples: `ncactl report`,
     `ncactl report --results results-smoke --scale smoke --no-sync-mlflow`.
     """
-    from ncactl.report_command import build_report, pick_scale, report_folder
+    from ncactl.commands.report import build_report, pick_scale
     from ncactl.store import ensure_writable_folder
 
     try:
@@ -343,7 +355,7 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
         if scale is None and chosen != FULL_SCALE:
             console.print(f"no runs at scale {FULL_SCALE}: reporting scale {chosen}", highlight=False)
         store = Store(results, chosen)
-        out = out or report_folder(store)
+        out = out or store.report_folder()
         ensure_writable_folder(out, f"report folder {out} is not writable")
         path, problems = build_report(store, specs, out, chosen)
     except (SpecError, StoreError) as error:
@@ -393,7 +405,7 @@ def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training 
     Rows are added beside the stored ones (keyed by weights, samples, seed, code version), never
     replaced; a setting already stored is shown, not computed again.
     """
-    from ncactl.evaluation_command import REACH_KEYS, reach_of_run
+    from ncactl.commands.evaluation import REACH_KEYS, reach_of_run
 
     try:
         row, added = reach_of_run(run, Store(results), samples=samples, weights=weights.value, seed=eval_seed)
@@ -424,7 +436,7 @@ def ising(size: Annotated[list[int], typer.Option("--size", help="lattice size L
     The exact Tc = 2.269 is marked, beside the thesis's 2.18. Examples: `ncactl criticality ising`,
     `ncactl criticality ising --size 16 --temperatures 2.0,2.27,2.5 --record 500 --replicas 4`.
     """
-    from ncactl.ising_command import run_ising
+    from ncactl.commands.ising import run_ising
 
     try:
         temps = [float(t) for t in temperatures.split(",") if t.strip()]

@@ -21,7 +21,6 @@ sync, mirroring an earlier rerun of the job, or a duplicate) is deleted and the 
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import math
 from collections.abc import Callable
@@ -30,10 +29,9 @@ from urllib.parse import unquote, urlparse
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 
 from ncactl.specs import flatten
-from ncactl.store import Store, scale_suffix
+from ncactl.store import Store, read_spec, run_table, scale_suffix
 
 MIRRORED_TAG = "ncactl.mirrored"
 """Set last on a complete MLflow run, to the ``finished`` time of the stored run it mirrors: a run
@@ -85,7 +83,6 @@ def quiet_third_party(log_file: Path) -> None:
     its own terminal handler)."""
     import mlflow  # noqa: F401
 
-    log_file.parent.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(log_file)
     handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
     for name in ("mlflow", "alembic"):
@@ -243,8 +240,8 @@ def write_run(client, experiment_id: str, folder: Path, manifest: dict, version:
     from mlflow.entities import Metric, Param, RunTag
     from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 
-    spec = json.loads((folder / "spec.json").read_text())
-    curves = thin(pq.read_table(folder / "metrics.parquet").to_pandas())
+    spec = read_spec(folder)
+    curves = thin(run_table(folder, "metrics"))
     numbers, texts = summary_metrics(manifest.get("summary") or {})
     fields = {**manifest, "scale": manifest.get("scale", scale)}
     tags = {key: str(fields.get(key) or "") for key in RUN_TAGS}

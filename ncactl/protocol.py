@@ -15,24 +15,23 @@ are abandoned without a trace, and :class:`~ncactl.interrupts.Interrupted` says 
 from __future__ import annotations
 
 import io
-import json
 import multiprocessing
 import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 import torch
 
 from ncactl import interrupts, records
 from ncactl.machine import machine_info
+from ncactl.options import Device, ProtocolOptions
 from ncactl.seeding import attempt_seed
-from ncactl.specs import Experiments, RunSpec
+from ncactl.specs import Experiments, RunSpec, load_experiments
 from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
 
@@ -89,6 +88,50 @@ def expand(experiments: Experiments, names: list[str], *, scale: str, seeds: int
     return jobs
 
 
+class ProtocolError(RuntimeError):
+    """A protocol that cannot start on this machine (no CUDA GPU for ``--device cuda``)."""
+
+
+def protocol_jobs(experiments: Experiments, names: list[str], options: ProtocolOptions,
+                  stage: str | None = None) -> list[Job]:
+    """The jobs a protocol command runs. ``stage="pretrain"`` (``ncactl pretrain``): a train
+    experiment's jobs only fill the pre-training cache (``Job.cache_only``)."""
+    jobs = expand(experiments, names, scale=options.scale, seeds=options.seeds, seed=options.seed,
+                  variants=list(options.variants) if options.variants else None)
+    return [replace(job, cache_only=stage == "pretrain" and job.spec.stage == "train", device=options.device.value)
+            for job in jobs]
+
+
+def run_protocol(experiments: Experiments | str | Path, names: list[str], options: ProtocolOptions = ProtocolOptions(),
+                 stage: str | None = None, *, on_start: Callable[[list[Job]], None] = lambda jobs: None,
+                 on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+                 progress: records.Progress = records.no_progress) -> ProtocolSummary:
+    """Run the named experiments as ``ncactl train`` (``stage="pretrain"``: ``ncactl pretrain``) does.
+
+    ``experiments``: the parsed spec file, or its path. ``on_start(jobs)`` is called once the jobs
+    are known and the store is writable, before any runs. The MLflow mirror is not brought level
+    here (:func:`ncactl.store.mirror_to_mlflow`, which the CLI calls after, unless ``--no-mlflow``).
+    Example: ``run_protocol("experiments.yaml", ["table3"], ProtocolOptions(scale="smoke", seed=0))``.
+
+    Raises:
+        SpecError: an unknown experiment, variant or scale, or a bad spec file.
+        StoreError: the results directory cannot be written.
+        ProtocolError: ``device`` cuda without a CUDA GPU.
+        interrupts.Interrupted: SIGINT / SIGTERM arrived (:func:`run_jobs`).
+    """
+    if options.device == Device.cuda and not torch.cuda.is_available():
+        raise ProtocolError("--device cuda: no CUDA GPU is available on this machine (torch.cuda.is_available() is False)")
+    if not isinstance(experiments, Experiments):
+        experiments = load_experiments(experiments)
+    jobs = protocol_jobs(experiments, names, options, stage)
+    store = Store(options.results, options.scale)
+    store.ensure_writable()
+    on_start(jobs)
+    return run_jobs(jobs, store, workers=options.workers, backend=options.backend.value,
+                    ray_address=options.ray_address, force=options.force, skip_failed=options.skip_failed,
+                    on_outcome=on_outcome, progress=progress)
+
+
 # ---------------------------------------------------------------------- one job
 
 def _tensor_bytes(payload: dict) -> bytes:
@@ -126,7 +169,7 @@ def ensure_pretrained(job: Job, store: Store, progress: records.Progress, attemp
     return cached
 
 
-def attempt_info(job: Job, cached: Path, attempt: int) -> dict:
+def attempt_info(job: Job, store: Store, cached: Path, attempt: int) -> dict:
     """A cached attempt's info, judged by the job's success test (``succeeded``, ``criteria``).
 
     Entries cached before the success test existed lack its measures: they are measured here
@@ -134,9 +177,9 @@ def attempt_info(job: Job, cached: Path, attempt: int) -> dict:
     """
     from ncactl.pretrain_success import judge, measure_state
 
-    info = json.loads((cached / "info.json").read_text())
+    info = store.pretrain_info(cached)
     if "measures" not in info:
-        state = torch.load(cached / "weights.pt", weights_only=True)
+        state = torch.load(store.pretrain_weights(cached), weights_only=True)
         info["measures"] = measure_state(job.spec, attempt_seed(job.seed, attempt), state)
     test = judge(info["measures"], job.spec)
     info.update(succeeded=test.succeeded, criteria=test.passed, failures=test.failures(), attempt=attempt)
@@ -164,7 +207,7 @@ def gate(job: Job, store: Store, progress: records.Progress, *, computed: bool =
                   else store.cached_pretrain(pretrain_key(job.spec, attempt_seed(job.seed, attempt))))
         if cached is None:
             return None
-        info = {**attempt_info(job, cached, attempt), "attempts": attempt + 1}
+        info = {**attempt_info(job, store, cached, attempt), "attempts": attempt + 1}
         if info["succeeded"] or not p.gated:
             return cached, info
     if job.spec.stage == "train":
@@ -186,9 +229,9 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
 
         return {k: v.detach().clone() for k, v in build_nca(job.spec, job.seed).params.items()}, {}
     cached, info = gate(job, store, progress)
-    metrics = pq.read_table(cached / "metrics.parquet").to_pandas()
+    metrics = store.pretrain_metrics(cached)
     recorder.metrics.extend(metrics.itertuples(index=False, name=None))
-    state = torch.load(cached / "weights.pt", weights_only=True)
+    state = torch.load(store.pretrain_weights(cached), weights_only=True)
     return state, info
 
 

@@ -178,14 +178,19 @@ def _matching(stored: pd.DataFrame, key: dict[str, Any]) -> pd.Series:
     return same
 
 
+def read_table(path: Path) -> pd.DataFrame:
+    """A stored Parquet file in the store's schema (:func:`store_schema`); StoreError if unreadable."""
+    try:
+        return store_schema(pq.read_table(path)).to_pandas()
+    except (OSError, pa.ArrowException) as error:
+        raise StoreError(f"{path} is unreadable: {error}") from None
+
+
 def find_rows(path: Path, key: dict[str, Any]) -> pd.DataFrame | None:
     """The rows of the Parquet file at ``path`` whose key columns equal ``key``, or None."""
     if not path.is_file():
         return None
-    try:
-        stored = store_schema(pq.read_table(path)).to_pandas()
-    except (OSError, pa.ArrowException) as error:
-        raise StoreError(f"{path} is unreadable: {error}") from None
+    stored = read_table(path)
     same = _matching(stored, key)
     return stored[same].reset_index(drop=True) if same.any() else None
 
@@ -438,6 +443,66 @@ class Store:
         return self._job_lock(final.parent.parent.name.removeprefix("experiment="),
                               final.parent.name.removeprefix("variant="), final.name.removeprefix("seed="))
 
+    def find_run(self, run: str | Path) -> Path:
+        """A run folder from a path, or from a run id looked up in every scale of this directory.
+
+        Raises:
+            StoreError: neither a folder nor a stored run id.
+        """
+        folder = Path(run)
+        if folder.is_dir():
+            return folder
+        for scaled in self.scales():
+            for candidate in scaled.run_folders():
+                manifest = scaled.manifest(candidate)
+                if manifest and manifest.get("run_id") == str(run):
+                    return candidate
+        raise StoreError(f"no run folder or run id {str(run)!r} (looked in every scale under {self.root})")
+
+    def run_rows(self, folder: Path, name: str, key: dict[str, Any]) -> pd.DataFrame | None:
+        """The rows of a run folder's ``<name>.parquet`` whose key columns equal ``key``, or None."""
+        return find_rows(Path(folder) / f"{name}.parquet", key)
+
+    def add_run_rows(self, folder: Path, name: str, rows: pd.DataFrame, keys: list[str]) -> tuple[pd.DataFrame, bool]:
+        """Add one keyed group of rows to a run folder's ``<name>.parquet`` (:func:`append_rows`:
+        stored rows are never replaced). Returns (the stored rows of this key, True when added now)."""
+        return append_rows(Path(folder) / f"{name}.parquet", rows, keys)
+
+    # ------------------------------------------------------------------ beside the run tree
+
+    def report_folder(self) -> Path:
+        """Where this scale's report goes: ``<root>/report`` at scale full,
+        ``<root>/scales/<scale>/report`` at any other (the Makefile follows the same rule)."""
+        return self.runs.parent / "report"
+
+    def findings(self) -> str | None:
+        """The hand-written reading of this scale's tables (``FINDINGS.md`` beside its run tree,
+        committed), or None."""
+        path = self.runs.parent / "FINDINGS.md"
+        return path.read_text().strip() if path.is_file() else None
+
+    @property
+    def ising_folder(self) -> Path:
+        """``<root>/ising``: the Ising scan behind Figs. 1-2 (one per results directory, no scale)."""
+        return self.root / "ising"
+
+    def ising_figures_folder(self) -> Path:
+        """Where ``ncactl criticality ising`` renders Figs. 1-2: the full-scale report's figures."""
+        return self.root / "report" / "figures"
+
+    def write_ising(self, scan: pd.DataFrame, profiles: pd.DataFrame) -> Path:
+        """Store an Ising study (``scan.parquet``: xi per replica; ``profiles.parquet``: C(r));
+        return its folder."""
+        self.ising_folder.mkdir(parents=True, exist_ok=True)
+        write_parquet(scan, self.ising_folder / "scan.parquet")
+        write_parquet(profiles, self.ising_folder / "profiles.parquet")
+        return self.ising_folder
+
+    def mlflow_log(self) -> Path:
+        """``<root>/mlflow.log``, MLflow's own log lines (its folder created)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        return self.root / "mlflow.log"
+
     # ------------------------------------------------------------------ pre-training cache
 
     def cached_pretrain(self, key: str) -> Path | None:
@@ -446,6 +511,18 @@ class Store:
 
     def pretrain_lock(self, key: str) -> filelock.FileLock:
         return filelock.FileLock(self.locks / f"pretrain.{key}.lock")
+
+    def pretrain_info(self, cached: Path) -> dict:
+        """The ``info.json`` of a cache entry (success measures, final xi, key, seed)."""
+        return json.loads((Path(cached) / "info.json").read_text())
+
+    def pretrain_weights(self, cached: Path) -> io.BytesIO:
+        """The serialised weights of a cache entry (``torch.load`` them; the store never imports torch)."""
+        return io.BytesIO((Path(cached) / "weights.pt").read_bytes())
+
+    def pretrain_metrics(self, cached: Path) -> pd.DataFrame:
+        """The pre-training curves of a cache entry (the metrics schema)."""
+        return pq.read_table(Path(cached) / "metrics.parquet").to_pandas()
 
     def commit_pretrain(self, key: str, weights: bytes, metrics: pd.DataFrame, info: dict) -> Path:
         final = self.cache / key
@@ -504,7 +581,20 @@ def runs_dataset(store: Store, name: str | None = None):
                       partition_base_dir=str(store.runs))
 
 
+def read_spec(folder: Path) -> dict:
+    """The resolved spec (``spec.json``) of a run folder, as stored."""
+    return json.loads((Path(folder) / "spec.json").read_text())
+
+
+def run_table(folder: Path, name: str) -> pd.DataFrame | None:
+    """Table ``<name>.parquet`` of a run folder (``"metrics"``, ``"lattice"``, ``"robustness"``, ...)
+    in the store's schema, or None when the run has none; StoreError when it is unreadable."""
+    path = Path(folder) / f"{name}.parquet"
+    return read_table(path) if path.is_file() else None
+
+
 def load_model_bytes(folder: Path) -> io.BytesIO:
+    """A run folder's ``model.pt`` (spec, final and best state), to ``torch.load``."""
     path = Path(folder) / "model.pt"
     if not path.is_file():
         raise StoreError(f"{folder} holds no model.pt")
@@ -566,7 +656,7 @@ def mirror_to_mlflow(store: Store, uri: str | None = None, progress=None) -> int
     uri = mirror.tracking_uri(store, uri)
     try:
         store.locks.mkdir(parents=True, exist_ok=True)
-        mirror.quiet_third_party(store.root / "mlflow.log")
+        mirror.quiet_third_party(store.mlflow_log())
         with filelock.FileLock(store.locks / "mlflow.lock", timeout=600):
             return mirror.mirror(store, uri, progress)
     except Exception as error:  # the mirror must never cost a stored run

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from ncactl.evaluation_command import evaluate_run, reach_of_run
+from ncactl.commands.evaluation import evaluate_run, reach_of_run
 from ncactl.protocol import expand, run_jobs
 from ncactl.specs import load_experiments
 from ncactl.store import PARTITION_KEYS, Store, append_rows, find_rows

@@ -6,7 +6,7 @@ import pandas as pd
 
 from ncactl import criticality
 from ncactl.report.ising_figure import render_ising_figures
-from ncactl.store import Store, write_parquet
+from ncactl.store import Store
 
 
 def run_ising(store: Store, *, sizes: list[int], temperatures: list[float], equilibration: int, record: int,
@@ -28,11 +28,8 @@ def run_ising(store: Store, *, sizes: list[int], temperatures: list[float], equi
         scans.append(pd.DataFrame(scan_rows))
         profiles.append(pd.DataFrame(profile_rows))
     scan, profile = pd.concat(scans, ignore_index=True), pd.concat(profiles, ignore_index=True)
-    folder = store.root / "ising"
-    folder.mkdir(parents=True, exist_ok=True)
-    write_parquet(scan, folder / "scan.parquet")
-    write_parquet(profile, folder / "profiles.parquet")
-    figures = render_ising_figures(scan, profile, store.root / "report" / "figures")
+    store.write_ising(scan, profile)
+    figures = render_ising_figures(scan, profile, store.ising_figures_folder())
     medians = scan.groupby(["L", "temperature"])["xi"].median().reset_index()
     peaks = {int(L): float(group.loc[group["xi"].idxmax(), "temperature"]) for L, group in medians.groupby("L")}
     return figures, peaks

@@ -9,11 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pandas as pd
-import pyarrow.parquet as pq
 
 from ncactl.report import write_report
 from ncactl.specs import Experiments, SpecError, spec_differences
-from ncactl.store import FULL_SCALE, Store, StoreError, collect, run_id, summaries
+from ncactl.store import FULL_SCALE, Store, StoreError, collect, run_id, run_table, summaries
 
 
 def _experiment_table(experiments: Experiments, scale: str) -> dict[str, dict]:
@@ -62,9 +61,8 @@ def _lattices(store: Store, frame: pd.DataFrame) -> pd.DataFrame | None:
             continue
         for label, row in (("good", group.loc[group["max_score"].idxmax()]),
                            ("bad", group.loc[group["max_score"].idxmin()])):
-            path = store.run_dir(experiment, row["variant"], int(row["seed"])) / "lattice.parquet"
-            if path.is_file():
-                lattice = pq.read_table(path).to_pandas()
+            lattice = run_table(store.run_dir(experiment, row["variant"], int(row["seed"])), "lattice")
+            if lattice is not None:
                 lattice.insert(0, "label", label)
                 lattice.insert(0, "seed", int(row["seed"]))
                 lattice.insert(0, "variant", row["variant"])
@@ -131,19 +129,13 @@ def pick_scale(root: Path, scale: str | None, *, allow_empty: bool = False) -> s
     return scale
 
 
-def report_folder(store: Store) -> Path:
-    """Where a scale's report goes: ``<results>/report`` at scale full,
-    ``<results>/scales/<scale>/report`` at any other (the Makefile follows the same rule)."""
-    return store.runs.parent / "report"
-
-
 def build_report(store: Store, experiments: Experiments, out: Path | None = None,
                  scale: str = "full") -> tuple[Path, list[str]]:
     """Write the report; return (REPORT.md path, unreadable files skipped).
 
     ``scale`` says how many seeds every experiment expects (missing runs are listed).
     """
-    out = out or report_folder(store)
+    out = out or store.report_folder()
     frame, problems = summaries(store)
     evals, bad_evals = collect(store, "evals")
     metrics, bad_metrics = collect(store, "metrics")
@@ -165,16 +157,16 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
                            "(median over replicas, IQR band); exact Tc = 2.269 solid, the thesis's 2.18 dashed."),
                           ("ising_correlation_profiles.png",
                            "Fig. 2: dynamic correlation C(r) of the 2D Ising model below, at and above Tc.")):
-        for path in (out / "figures" / name, store.root / "report" / "figures" / name):
+        for path in (out / "figures" / name, store.ising_figures_folder() / name):
             if path.is_file():
                 extra.append((path, caption))
                 break
     notes = (f"Rendered by `ncactl report` from {len(frame)} stored runs under `{store.runs}`, "
              f"against the seeds of scale `{scale}`. "
              f"Our numbers beside the thesis's; thresholds and definitions as in docs/method.md section 7.")
-    findings = store.runs.parent / "FINDINGS.md"  # hand-written reading of this scale's tables, committed
-    if findings.is_file():
-        notes += "\n\n" + findings.read_text().strip()
+    findings = store.findings()  # hand-written reading of this scale's tables, committed
+    if findings is not None:
+        notes += "\n\n" + findings
     path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
                         experiments=_experiment_table(experiments, scale), lattices=_lattices(store, frame),
                         extra_figures=extra, missing=stale, notes=notes, validation_stage="validation")

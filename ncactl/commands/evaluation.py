@@ -20,35 +20,13 @@ from ncactl.evaluate import Condition, run_episodes
 from ncactl.nca import NCA
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import RunSpec
-from ncactl.store import (
-    CODE_VERSION,
-    Store,
-    StoreError,
-    append_rows,
-    ensure_writable_file,
-    find_rows,
-    load_model_bytes,
-    read_run,
-)
+from ncactl.store import CODE_VERSION, Store, StoreError, ensure_writable_file, load_model_bytes, read_run
 
 EVALUATION_KEYS = ["condition", "weights", "eval_seed", "episodes", "max_steps", "code_version"]
 """What defines an evaluation in ``robustness.parquet`` (the episode seeds follow from seed and count)."""
 REACH_KEYS = ["weights", "samples", "eval_seed", "code_version"]
 """What defines a row of ``reach.parquet``."""
 WEIGHTS = ("final", "best")
-
-
-def find_run(store: Store, run: str) -> Path:
-    """A run folder from a path or a run id."""
-    folder = Path(run)
-    if folder.is_dir():
-        return folder
-    for scaled in store.scales():
-        for candidate in scaled.run_folders():
-            manifest = scaled.manifest(candidate)
-            if manifest and manifest.get("run_id") == run:
-                return candidate
-    raise StoreError(f"no run folder or run id {run!r} (looked in every scale under {store.root})")
 
 
 def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]:
@@ -81,13 +59,12 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
     """
     if gif is not None:
         ensure_writable_file(gif)
-    folder = find_run(store, run)
+    folder = store.find_run(run)
     spec, nca = load_controller(folder, weights)
     parsed = Condition.parse(condition, nca.n_obs)
     seeds = episode_seeds(numpy_rng(seed, "eval"), episodes, evaluation=True)
     key = dict(zip(EVALUATION_KEYS, (condition, weights, seed, episodes, max_steps, CODE_VERSION), strict=True))
-    path = folder / "robustness.parquet"
-    mine, added = find_rows(path, key), False
+    mine, added = store.run_rows(folder, "robustness", key), False
     if mine is None:
         with torch.no_grad():
             result = run_episodes(nca.stacked(), nca, spec.env.id, seeds.reshape(-1, 1), max_steps, parsed)
@@ -95,7 +72,7 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
                              "env_seed": seeds, "score": result.score[:, 0].astype(float),
                              "length": result.length[:, 0].astype(np.int64), "max_steps": max_steps,
                              "eval_seed": seed, "episodes": episodes, "code_version": CODE_VERSION})
-        mine, added = append_rows(path, rows, EVALUATION_KEYS)
+        mine, added = store.add_run_rows(folder, "robustness", rows, EVALUATION_KEYS)
     if gif is not None:
         from ncactl.animation import write_gif
 
@@ -116,13 +93,12 @@ def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: in
     """
     from ncactl.reach import input_reach
 
-    folder = find_run(store, run)
+    folder = store.find_run(run)
     _, nca = load_controller(folder, weights)
-    path = folder / "reach.parquet"
-    stored = find_rows(path, dict(zip(REACH_KEYS, (weights, samples, seed, CODE_VERSION), strict=True)))
+    stored = store.run_rows(folder, "reach", dict(zip(REACH_KEYS, (weights, samples, seed, CODE_VERSION), strict=True)))
     if stored is not None:
         return stored.tail(1), False
     measures = input_reach(nca.stacked(), nca, torch_generator(seed, "reach"), samples=samples)
     row = pd.DataFrame([{"weights": weights, "samples": samples, "eval_seed": seed, "code_version": CODE_VERSION, **measures}])
-    stored, added = append_rows(path, row, REACH_KEYS)
+    stored, added = store.add_run_rows(folder, "reach", row, REACH_KEYS)
     return stored.tail(1), added
