@@ -15,12 +15,14 @@ import typing
 import warnings
 from collections.abc import Callable
 from enum import StrEnum
+from importlib import metadata
 from pathlib import Path
 from typing import Annotated
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import typer  # noqa: E402
+import yaml  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn  # noqa: E402
 from rich.table import Table  # noqa: E402
@@ -28,7 +30,17 @@ from rich.table import Table  # noqa: E402
 from ncactl.interrupts import EXIT_STATUS, Interrupted  # noqa: E402
 from ncactl.options import Backend, Device, OptionsError, ProtocolOptions, Weights  # noqa: E402
 from ncactl.specs import SpecError, load_experiments  # noqa: E402
-from ncactl.store import FULL_SCALE, Store, StoreError, scale_suffix  # noqa: E402
+from ncactl.store import (  # noqa: E402
+    CODE_VERSION,
+    FULL_SCALE,
+    Store,
+    StoreError,
+    ensure_writable_file,
+    ensure_writable_folder,
+    git_commit,
+    mirror_to_mlflow,
+    scale_suffix,
+)
 
 HELP = {"help_option_names": ["-h", "--help"]}
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, context_settings=HELP,
@@ -70,8 +82,6 @@ DeviceOpt = Annotated[Device, typer.Option("--device", help="where training runs
 def mirror(store: Store, uri: str | None, quiet: bool = False) -> int:
     """Bring the MLflow mirror level with a progress bar; print its warning, if any; return the
     number of runs written."""
-    from ncactl.store import mirror_to_mlflow
-
     with Progress(TextColumn("MLflow mirror"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=quiet or not console.is_terminal, transient=True) as bar:
         task = bar.add_task("mirror", total=None)
@@ -86,10 +96,6 @@ def mirror(store: Store, uri: str | None, quiet: bool = False) -> int:
 
 def version_text() -> str:
     """``ncactl <package version> (code version <CODE_VERSION>, commit <git commit>)``."""
-    from importlib import metadata
-
-    from ncactl.store import CODE_VERSION, git_commit
-
     try:
         package = metadata.version("ncactl")
     except metadata.PackageNotFoundError:
@@ -112,8 +118,6 @@ def root(ctx: typer.Context,
 def experiment_names(path: Path = Path("experiments.yaml")) -> str:
     """The experiment names of ``path`` (else of the repository's experiments.yaml), for help texts;
     "" when neither can be read (help must never fail)."""
-    import yaml
-
     for candidate in (path, Path(__file__).resolve().parents[1] / "experiments.yaml"):
         try:
             return ", ".join(yaml.safe_load(candidate.read_text())["experiments"])
@@ -208,7 +212,7 @@ class ProtocolDisplay:
 def run_protocol(names: list[str], experiments: Path, options: ProtocolOptions, stage: str | None = None) -> None:
     """:func:`ncactl.protocol.run_protocol` with a progress display, the MLflow mirror after it and
     a summary; exit 2 when it cannot start, 1 when any job failed, 130 when a signal stopped it."""
-    from ncactl import protocol  # imports torch: 1-2 s that `ncactl --help` need not pay
+    from ncactl import protocol  # torch, gymnasium: import ncactl.protocol 6.5 s, ncactl.cli 2.4 s (measured)
 
     display = ProtocolDisplay(options)
     try:
@@ -301,7 +305,6 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
     `ncactl evaluate RUN --weights best --condition damage --episodes 20 --gif run.gif`.
     """
     from ncactl.commands.evaluation import evaluate_run
-    from ncactl.store import ensure_writable_file
 
     chosen = ["final", "best"] if weights == EvalWeights.both else [weights.value]
     if gif is not None:
@@ -341,7 +344,6 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
     `ncactl report --results results-smoke --scale smoke --no-sync-mlflow`.
     """
     from ncactl.commands.report import build_report, pick_scale
-    from ncactl.store import ensure_writable_folder
 
     try:
         specs = load_experiments(experiments)
@@ -375,7 +377,6 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
     earlier rerun of its job) is deleted and written again. Examples: `ncactl sync`,
     `ncactl sync --results results-smoke`, then `mlflow ui --backend-store-uri sqlite:///results/mlflow.db`.
     """
-    from ncactl.store import ensure_writable_folder
 
     if not results.is_dir():
         fail(f"no results directory {results}")

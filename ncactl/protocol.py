@@ -27,10 +27,16 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ncactl import interrupts, records
+from ncactl import interrupts, pretrain_success, records
+from ncactl.ddqn import train_ddqn
+from ncactl.envs import env_info
+from ncactl.es import train_es
+from ncactl.evaluate import curve_metrics, run_episodes
 from ncactl.machine import machine_info
+from ncactl.nca import NCA
 from ncactl.options import Device, ProtocolOptions
-from ncactl.seeding import attempt_seed
+from ncactl.pretrain import build_nca, pretrain
+from ncactl.seeding import attempt_seed, episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import Experiments, RunSpec, load_experiments
 from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
@@ -151,8 +157,6 @@ class PretrainingFailed(RuntimeError):
 def ensure_pretrained(job: Job, store: Store, progress: records.Progress, attempt: int = 0) -> Path:
     """The cache folder of pre-training ``attempt`` of the job (sub-seed ``attempt_seed``), computed
     once per content hash. Its info holds the success measures (:mod:`ncactl.pretrain_success`)."""
-    from ncactl.pretrain import pretrain
-    from ncactl.pretrain_success import measure_state
 
     seed = attempt_seed(job.seed, attempt)
     key = pretrain_key(job.spec, seed)
@@ -162,7 +166,7 @@ def ensure_pretrained(job: Job, store: Store, progress: records.Progress, attemp
             inner = RunRecorder()
             result = pretrain(job.spec, seed, inner.logger("pretrain"), progress, device=job.device)
             info = {"final_xi": result.final_xi, "final_loss": result.final_loss,
-                    "measures": measure_state(job.spec, seed, result.state), "seed": seed,
+                    "measures": pretrain_success.measure_state(job.spec, seed, result.state), "seed": seed,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,
                     "method": job.spec.pretrain.method, "machine": machine_info()}
             cached = store.commit_pretrain(key, _tensor_bytes(result.state), inner.metrics_frame(), info)
@@ -175,13 +179,11 @@ def attempt_info(job: Job, store: Store, cached: Path, attempt: int) -> dict:
     Entries cached before the success test existed lack its measures: they are measured here
     from the stored weights (deterministic, the weights untouched) and not written back.
     """
-    from ncactl.pretrain_success import judge, measure_state
-
     info = store.pretrain_info(cached)
     if "measures" not in info:
         state = torch.load(store.pretrain_weights(cached), weights_only=True)
-        info["measures"] = measure_state(job.spec, attempt_seed(job.seed, attempt), state)
-    test = judge(info["measures"], job.spec)
+        info["measures"] = pretrain_success.measure_state(job.spec, attempt_seed(job.seed, attempt), state)
+    test = pretrain_success.judge(info["measures"], job.spec)
     info.update(succeeded=test.succeeded, criteria=test.passed, failures=test.failures(), attempt=attempt)
     return info
 
@@ -225,8 +227,6 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
         Method ``none``: the fresh network of the run's ``init`` stream and an empty info; nothing cached.
     """
     if job.spec.pretrain.method == "none":
-        from ncactl.pretrain import build_nca
-
         return {k: v.detach().clone() for k, v in build_nca(job.spec, job.seed).params.items()}, {}
     cached, info = gate(job, store, progress)
     metrics = store.pretrain_metrics(cached)
@@ -238,8 +238,6 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
 def run_summary(spec: RunSpec, curve_steps: list[int], curve_scores: list[float],
                 pretrain_info: dict) -> dict:
     """Per-run metrics stored in the manifest and read by the report."""
-    from ncactl.evaluate import curve_metrics
-
     summary = curve_metrics(np.asarray(curve_steps), np.asarray(curve_scores), spec.env.id)
     summary.update(env=spec.env.id, arch=spec.arch, pretrain=spec.pretrain.method,
                    control=spec.control if spec.stage == "train" else "none",
@@ -259,10 +257,6 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
     Returns:
         long frame: channel, row, col, value (for the report's Figs. 7 / 15).
     """
-    from ncactl.envs import env_info
-    from ncactl.evaluate import run_episodes
-    from ncactl.nca import NCA
-    from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 
     info = env_info(spec.env.id)
     nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
@@ -286,10 +280,7 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         if spec.stage == "pretrain":
             summary = run_summary(spec, [], [], info)
         else:
-            if spec.control == "ddqn":
-                from ncactl.ddqn import train_ddqn as train
-            else:
-                from ncactl.es import train_es as train
+            train = train_ddqn if spec.control == "ddqn" else train_es
             result = train(spec, job.seed, state, recorder.logger("train"), progress, device=job.device)
             for step, episode, env_seed, score, length in result.evals:
                 recorder.add_eval("validation", step, episode, env_seed, score, length)

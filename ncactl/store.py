@@ -39,6 +39,7 @@ from typing import Any
 import filelock
 import pandas as pd
 import pyarrow as pa
+import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from ncactl.specs import GATE_FIELDS, READOUT_FIELDS, RunSpec, spec_hash
@@ -570,8 +571,6 @@ def runs_dataset(store: Store, name: str | None = None):
     file is read under the union of their schemas (columns a file lacks are null). Non-Parquet
     files of the run folders (spec, manifest, weights) are skipped.
     """
-    import pyarrow.dataset as ds
-
     pattern = f"experiment=*/variant=*/seed=*/{name or '*'}.parquet"
     files = sorted(str(p) for p in store.runs.glob(pattern))
     keys = pa.schema([("experiment", pa.string()), ("variant", pa.string()), ("seed", pa.int64())])

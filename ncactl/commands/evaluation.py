@@ -15,9 +15,12 @@ import numpy as np
 import pandas as pd
 import torch
 
+from ncactl.animation import write_gif
 from ncactl.envs import env_info
 from ncactl.evaluate import Condition, run_episodes
 from ncactl.nca import NCA
+from ncactl.options import Weights
+from ncactl.reach import input_reach
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import RunSpec
 from ncactl.store import CODE_VERSION, Store, StoreError, ensure_writable_file, load_model_bytes, read_run
@@ -26,7 +29,7 @@ EVALUATION_KEYS = ["condition", "weights", "eval_seed", "episodes", "max_steps",
 """What defines an evaluation in ``robustness.parquet`` (the episode seeds follow from seed and count)."""
 REACH_KEYS = ["weights", "samples", "eval_seed", "code_version"]
 """What defines a row of ``reach.parquet``."""
-WEIGHTS = ("final", "best")
+WEIGHTS = tuple(w.value for w in Weights)
 
 
 def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]:
@@ -42,7 +45,8 @@ def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]
     except Exception as error:  # torch.load raises many kinds (UnpicklingError, EOFError, ...)
         raise StoreError(f"{folder / 'model.pt'} is corrupt: {type(error).__name__}: {str(error)[:200]}") from None
     info = env_info(spec.env.id)
-    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch.Generator().manual_seed(0))
+    # the run's own init stream; load_state_dict overwrites every parameter it draws
+    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(int(data["manifest"]["seed"]), "init"))
     nca.params.load_state_dict(state)
     return spec, nca
 
@@ -74,8 +78,6 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
                              "eval_seed": seed, "episodes": episodes, "code_version": CODE_VERSION})
         mine, added = store.add_run_rows(folder, "robustness", rows, EVALUATION_KEYS)
     if gif is not None:
-        from ncactl.animation import write_gif
-
         write_gif(spec, nca, gif, int(seeds[0]), max_steps, parsed)
     high = env_info(spec.env.id).success_high
     summary = pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
@@ -91,8 +93,6 @@ def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: in
         (one row: weights, samples, eval_seed, code_version and the reach measures; True when it was
         computed and added now, False when the same row was stored already).
     """
-    from ncactl.reach import input_reach
-
     folder = store.find_run(run)
     _, nca = load_controller(folder, weights)
     stored = store.run_rows(folder, "reach", dict(zip(REACH_KEYS, (weights, samples, seed, CODE_VERSION), strict=True)))
