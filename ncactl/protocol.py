@@ -261,7 +261,7 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
     info = env_info(spec.env.id)
     nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
     nca.params.load_state_dict(state)
-    seeds = episode_seeds(numpy_rng(seed + 7, "eval"), 1, evaluation=True).reshape(1, 1)
+    seeds = episode_seeds(numpy_rng(seed, "lattice_episode"), 1, evaluation=True).reshape(1, 1)
     episode = run_episodes(nca.stacked(), nca, spec.env.id, seeds, min(500, spec.env.max_steps),
                            record_frames=True)
     lattice = episode.frames[-1].numpy()

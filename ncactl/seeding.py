@@ -31,6 +31,7 @@ STREAMS = (
     "xi",  # the fixed protocol that measures xi during pre-training
     "reach",  # the input-reach diagnostic (ncactl criticality reach)
     "episode",  # one evaluation episode's lattice, fire masks and conditions, seeded by its env seed
+    "lattice_episode",  # the greedy episode whose final lattice a run stores (lattice.parquet, Figs. 7 / 15)
 )
 
 EVAL_SEED_OFFSET = 2**31
