@@ -8,7 +8,16 @@ import torch
 from ncactl import pretrain as pretrain_module
 from ncactl import records
 from ncactl.nca import flat_index, random_lattices, read_outputs
-from ncactl.pretrain import POST_PROCESS_PARAMS, build_nca, mean_target_loss, pretrain, random_positions
+from ncactl.pretrain import (
+    POST_PROCESS_PARAMS,
+    build_nca,
+    explicit_loss,
+    mean_target_loss,
+    measure_xi,
+    pretrain,
+    random_positions,
+    xi_record,
+)
 
 
 def logged(spec, seed: int = 0):
@@ -103,6 +112,46 @@ def test_target_methods_train_the_readout(make_spec, method, pre):
     result, _ = logged(spec)
     assert not torch.equal(result.state["readout_w"], fresh["readout_w"])
     assert not torch.equal(result.state["readout_b"], fresh["readout_b"])
+
+
+def task_curve(make_spec, method: str, seed: int, lr: float, steps: int, arch: dict) -> list[float]:
+    """The logged task loss of a pre-training whose every batch is fresh lattices (pool = batch =
+    fresh_per_batch): the batches, inputs and fire masks then depend on the seed alone, not on the
+    weights, so two learning rates meet the very same batches."""
+    spec = make_spec({"nca": arch, "pretrain": {"method": method, "lr": lr, "steps": steps, "batch": 8, "pool_size": 8,
+                                               "fresh_per_batch": 8, "xi_every": 1000}})
+    _, calls = logged(spec, seed)
+    return [values[records.PRETRAIN_TASK_LOSS] for _, values in calls if records.PRETRAIN_TASK_LOSS in values]
+
+
+@pytest.mark.parametrize("method, steps", [("standard", 30), ("implicit", 80)])
+def test_target_methods_lower_the_task_loss_on_the_same_batches(make_spec, method, steps):
+    """Trained (lr 3e-3) against frozen (lr 1e-9) on identical batches, over the second half of the
+    steps. The old architecture: the new one starts on the plateau of outputs near 0 that full-scale
+    pre-training leaves only after ~150 steps of batch 32 (measured, results/ seed 0); at this size
+    implicit's random positions need 80 steps to show (measured over seeds 0-2: 2 of 3 lower at 80)."""
+    old = {"pre_process": False, "post_process": False}
+    trained = task_curve(make_spec, method, 1, 3e-3, steps, old)[steps // 2:]
+    frozen = task_curve(make_spec, method, 1, 1e-9, steps, old)[steps // 2:]
+    assert sum(trained) < sum(frozen), (sum(trained), sum(frozen))
+    assert sum(t < f for t, f in zip(trained, frozen, strict=True)) >= 0.6 * len(trained)
+
+
+def test_explicit_pretraining_raises_xi_as_its_loss_of_1_over_xi_falls(make_spec):
+    """The explicit loss is 1/xi (with the C(1) bootstrap while no point of C(r) is above the fit's
+    floor): on the fixed xi protocol, training must lower that loss and raise the measured xi."""
+    spec = make_spec({"nca": {"height": 8, "width": 8}, "pretrain": {"method": "explicit", "steps": 20, "xi_every": 20}})
+    fresh = build_nca(spec, 0)
+    result, calls = logged(spec, 0)
+    trained = build_nca(spec, 0)
+    trained.params.load_state_dict(result.state)
+    with torch.no_grad():
+        before, after = (float(explicit_loss(xi_record(n.stacked(), n, spec.pretrain, 0), spec.pretrain))
+                         for n in (fresh, trained))
+    assert after < before
+    xi_before = measure_xi(fresh.stacked(), fresh, spec.pretrain, 0)
+    assert calls[0][1][records.PRETRAIN_XI] == xi_before  # step 0 logs the fresh network's xi
+    assert result.final_xi > xi_before
 
 
 def spy_positions(monkeypatch) -> list[torch.Tensor]:

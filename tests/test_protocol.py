@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -99,13 +100,28 @@ def test_run_folders_are_complete_and_the_tree_reads_as_one_dataset(tiny_file: P
     assert not list(store.runs.rglob(".tmp-*"))
 
 
-def test_shared_pretraining_is_computed_once(tiny_file: Path, tmp_path: Path) -> None:
+def test_shared_pretraining_is_computed_once(tiny_file: Path, tmp_path: Path, monkeypatch) -> None:
+    """table5's ddqn and es share one explicit pre-training (the pre-training key leaves out the
+    control); table3's implicit one is another. Counted: the cache listing alone would look the
+    same had the second job pre-trained again."""
+    from ncactl import protocol
+
+    calls: list[tuple[str, int]] = []
+    real = protocol.pretrain
+
+    def counted(spec, seed, *args, **kwargs):
+        calls.append((spec.pretrain.method, seed))
+        return real(spec, seed, *args, **kwargs)
+
+    monkeypatch.setattr(protocol, "pretrain", counted)
     store = Store(tmp_path / "results")
     experiments = load_experiments(tiny_file)
-    run_jobs(expand(experiments, ["table3"], scale="full", variants=["implicit"]), store)
-    cached = sorted(p.name for p in store.cache.iterdir())
-    run_jobs(expand(experiments, ["table2"], scale="full", variants=["new"]), store)  # same pre-training
-    assert sorted(p.name for p in store.cache.iterdir()) == cached
+    first = run_jobs(expand(experiments, ["table5"], scale="full", seed=0), store)  # in this process
+    assert first.count("done") == 2 and calls == [("explicit", 0)]
+    assert run_jobs(expand(experiments, ["table5"], scale="full", seed=0), store, force=True).count("done") == 2
+    run_jobs(expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"]), store)
+    assert calls == [("explicit", 0), ("implicit", 0)]  # forced reruns take the cached weights
+    assert len(list(store.cache.iterdir())) == 2
 
 
 def test_pretrain_of_a_train_experiment_fills_the_cache_and_writes_no_run_folder(tiny_file: Path, tmp_path: Path) -> None:
@@ -275,9 +291,12 @@ def test_an_unwritable_gif_path_exits_2_before_any_episode_runs(trained_run: Pat
 
 
 def test_help_lists_every_command() -> None:
-    result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120"})
-    for command in ("pretrain", "train", "evaluate", "ablate", "report", "criticality"):
-        assert command in result.output
+    """Each command is a row of the help's command panel (a substring test could not fail for
+    "train", which "pretrain" contains)."""
+    result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120", "COLUMNS": "120"})
+    assert result.exit_code == 0, result.output
+    listed = re.findall(r"^\W*([a-z]+)\s{2,}\S", result.output.split("Commands")[1], flags=re.MULTILINE)
+    assert listed == ["pretrain", "train", "ablate", "evaluate", "report", "sync", "criticality"], result.output
 
 
 def test_each_scale_has_its_own_run_tree_and_shares_the_pretrain_cache(tiny_file: Path, tmp_path: Path) -> None:
