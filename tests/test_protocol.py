@@ -241,6 +241,40 @@ def trained_run(tiny_file: Path, tmp_path: Path) -> Path:
     return store.run_folders()[0]
 
 
+@pytest.mark.parametrize("weights", ["final", "best"])
+def test_a_reloaded_model_reproduces_its_stored_validation_scores(trained_run: Path, weights: str) -> None:
+    """Save / load round trip: model.pt's final weights are the last validation point's, its best
+    weights the best point's (the first of the highest mean); replayed on the stored env seeds they
+    score exactly what evals.parquet holds."""
+    from ncactl.commands.evaluation import load_controller
+    from ncactl.evaluate import run_episodes
+
+    evals = read_run(trained_run)["evals"]
+    means = evals.groupby("step")["score"].mean()
+    step = means.index[-1] if weights == "final" else means.idxmax()
+    stored = evals[evals["step"] == step].sort_values("episode")
+    spec, nca = load_controller(trained_run, weights)
+    with torch.no_grad():
+        replay = run_episodes(nca.stacked(), nca, spec.env.id, stored["env_seed"].to_numpy().reshape(-1, 1),
+                              spec.env.max_steps)
+    assert replay.score[:, 0].tolist() == stored["score"].tolist()
+    assert replay.length[:, 0].tolist() == stored["length"].tolist()
+
+
+def test_run_protocol_is_callable_without_the_cli(tiny_file: Path, tmp_path: Path) -> None:
+    from ncactl.options import ProtocolOptions
+    from ncactl.protocol import run_protocol
+
+    started = []
+    options = ProtocolOptions(results=tmp_path / "r", scale="smoke", seed=1, variants=("implicit",))
+    summary = run_protocol(tiny_file, ["table3"], options, on_start=started.append)
+    assert summary.count("done") == 1 and [job.name for job in started[0]] == ["table3@smoke/implicit/seed=1"]
+    assert run_protocol(load_experiments(tiny_file), ["table3"], options).count("skipped") == 1
+    cached = run_protocol(tiny_file, ["table5"], ProtocolOptions(results=tmp_path / "r", seed=0), stage="pretrain")
+    assert [o.status for o in cached.outcomes] == ["done", "skipped"]  # ddqn and es share one pre-training
+    assert Store(tmp_path / "r").run_folders() == []  # a train experiment's pre-training fills the cache only
+
+
 @pytest.mark.parametrize("args, choices", [
     (["evaluate", "{run}", "--weights", "bogus"], ["final", "best"]),
     (["criticality", "reach", "{run}", "--weights", "bogus"], ["final", "best"]),
