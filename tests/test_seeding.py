@@ -23,8 +23,7 @@ from ncactl.seeding import (
     uniform,
     uniform_steps,
 )
-
-PACKAGE = Path(__file__).resolve().parents[1] / "ncactl"
+from tests.source_rules import offenders, rule_hits
 
 OWN_SEEDS = {
     "seeding.py": "makes the streams",
@@ -84,36 +83,26 @@ def test_uniform_steps_is_the_same_numbers_as_consecutive_uniform_calls(source: 
     assert uniform_steps(0, (2, 3), make()).shape == (0, 2, 3)
 
 
-def seeding_breaches(path: Path) -> list[str]:
-    """``line: what`` for every seed made outside the streams: ``manual_seed``, a fresh numpy
-    generator, and a stream whose seed is arithmetic on another (``numpy_rng(seed + 7, ...)``)."""
-    found = []
-    for node in ast.walk(ast.parse(path.read_text())):
-        if not isinstance(node, ast.Call):
-            continue
-        name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
-        if name in ("manual_seed", "default_rng", "seed", "SeedSequence"):
-            found.append(f"{node.lineno}: {name}()")
-        elif name in ("numpy_rng", "torch_generator") and node.args and isinstance(node.args[0], ast.BinOp):
-            found.append(f"{node.lineno}: {name}() of a derived seed")
-    return found
+def own_seed(node: ast.Call) -> str | None:
+    """A seed made outside the streams: ``manual_seed``, a fresh numpy generator or seed sequence,
+    or a stream whose seed is arithmetic on another (``numpy_rng(seed + 7, ...)``)."""
+    name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+    if name in ("manual_seed", "default_rng", "seed", "SeedSequence"):
+        return f"{name}()"
+    if name in ("numpy_rng", "torch_generator") and node.args and isinstance(node.args[0], ast.BinOp):
+        return f"{name}() of a derived seed"
+    return None
 
 
 def test_library_code_seeds_nothing_outside_the_named_streams() -> None:
-    offenders = {}
-    for path in sorted(PACKAGE.rglob("*.py")):
-        relative = str(path.relative_to(PACKAGE))
-        if relative not in OWN_SEEDS and (found := seeding_breaches(path)):
-            offenders[relative] = found
-    assert offenders == {}, f"use a named stream of ncactl.seeding: {offenders}"
+    found = offenders(own_seed, OWN_SEEDS)
+    assert found == {}, f"use a named stream of ncactl.seeding: {found}"
 
 
 def test_the_seeding_scan_finds_each_kind_of_breach(tmp_path: Path) -> None:
-    source = tmp_path / "module.py"
-    source.write_text("def f(seed):\n"
-                      "    torch.Generator().manual_seed(0)\n"
-                      "    numpy_rng(seed + 7, 'eval')\n"
-                      "    np.random.default_rng(3)\n"
-                      "    numpy_rng(seed, 'eval')\n")
-    assert [line.split(": ")[1] for line in seeding_breaches(source)] == [
-        "manual_seed()", "numpy_rng() of a derived seed", "default_rng()"]
+    source = ("def f(seed):\n"
+              "    torch.Generator().manual_seed(0)\n"
+              "    numpy_rng(seed + 7, 'eval')\n"
+              "    np.random.default_rng(3)\n"
+              "    numpy_rng(seed, 'eval')\n")
+    assert rule_hits(own_seed, source, tmp_path) == ["manual_seed()", "numpy_rng() of a derived seed", "default_rng()"]

@@ -12,8 +12,7 @@ import pandas as pd
 import pytest
 
 from ncactl.store import FULL_SCALE, RunRecorder, Store, StoreError, read_run, run_id, run_table, training_key
-
-PACKAGE = Path(__file__).resolve().parents[1] / "ncactl"
+from tests.source_rules import offenders, rule_hits
 
 FILE_METHODS = {"read_text", "write_text", "read_bytes", "write_bytes", "mkdir", "unlink", "rmdir", "touch",
                 "to_parquet", "to_csv", "savefig"}
@@ -32,57 +31,44 @@ ALLOWED = {
 }
 
 
-def file_io_calls(path: Path) -> list[str]:
-    """``line: call`` for every call in ``path`` that reads or writes a file, by the rules above:
-    open(), the file methods, the file functions, and torch.load / torch.save of anything but an
-    in-memory buffer (the store hands weights over as ``io.BytesIO``)."""
-    found = []
-    for node in ast.walk(ast.parse(path.read_text())):
-        if not isinstance(node, ast.Call):
-            continue
-        func = node.func
-        if isinstance(func, ast.Name) and func.id == "open":
-            found.append(f"{node.lineno}: open()")
-        elif isinstance(func, ast.Attribute):
-            owner = func.value.id if isinstance(func.value, ast.Name) else None
-            if (owner, func.attr) in FILE_FUNCTIONS:
-                found.append(f"{node.lineno}: {owner}.{func.attr}()")
-            elif owner == "torch" and func.attr in ("load", "save"):
-                target = node.args[0 if func.attr == "load" else 1] if node.args else None
-                in_memory = (isinstance(target, ast.Call) and not (isinstance(target.func, ast.Name) and target.func.id == "Path")
-                             or isinstance(target, ast.Name) and target.id == "buffer")
-                if not in_memory:
-                    found.append(f"{node.lineno}: torch.{func.attr}() of a path")
-            elif func.attr in FILE_METHODS:
-                found.append(f"{node.lineno}: .{func.attr}()")
-    return found
-
-
-def allowed(path: Path) -> bool:
-    relative = path.relative_to(PACKAGE)
-    return relative.parts[0] in ALLOWED or str(relative) in ALLOWED
+def file_io(node: ast.Call) -> str | None:
+    """The file I/O a call does, by the rules above: open(), the file methods, the file functions,
+    and torch.load / torch.save of anything but an in-memory buffer (the store hands weights over
+    as ``io.BytesIO``)."""
+    func = node.func
+    if isinstance(func, ast.Name) and func.id == "open":
+        return "open()"
+    if not isinstance(func, ast.Attribute):
+        return None
+    owner = func.value.id if isinstance(func.value, ast.Name) else None
+    if (owner, func.attr) in FILE_FUNCTIONS:
+        return f"{owner}.{func.attr}()"
+    if owner == "torch" and func.attr in ("load", "save"):
+        target = node.args[0 if func.attr == "load" else 1] if node.args else None
+        in_memory = (isinstance(target, ast.Call) and not (isinstance(target.func, ast.Name) and target.func.id == "Path")
+                     or isinstance(target, ast.Name) and target.id == "buffer")
+        return None if in_memory else f"torch.{func.attr}() of a path"
+    return f".{func.attr}()" if func.attr in FILE_METHODS else None
 
 
 def test_no_module_but_the_store_reads_or_writes_files() -> None:
-    offenders = {str(p.relative_to(PACKAGE)): calls for p in sorted(PACKAGE.rglob("*.py"))
-                 if not allowed(p) and (calls := file_io_calls(p))}
-    assert offenders == {}, f"file I/O outside ncactl/store.py (route it through a store method): {offenders}"
+    found = offenders(file_io, ALLOWED)
+    assert found == {}, f"file I/O outside ncactl/store.py (route it through a store method): {found}"
 
 
 def test_the_scan_sees_the_kinds_of_file_io_it_forbids(tmp_path: Path) -> None:
     """The rule above must be able to fail: each forbidden call is found, an in-memory one is not."""
-    source = tmp_path / "module.py"
-    source.write_text("import torch, json, pyarrow.parquet as pq\n"
-                      "def f(folder, state, buffer):\n"
-                      "    open(folder / 'a')\n"
-                      "    (folder / 'b.json').read_text()\n"
-                      "    pq.read_table(folder / 'c.parquet')\n"
-                      "    torch.load(folder / 'model.pt')\n"
-                      "    torch.load(io.BytesIO(b''))\n"
-                      "    torch.load(Path('model.pt'))\n"
-                      "    torch.save(state, buffer)\n"
-                      "    frame.to_parquet(folder / 'd.parquet')\n")
-    assert [line.split(": ")[1] for line in file_io_calls(source)] == [
+    source = ("import torch, json, pyarrow.parquet as pq\n"
+              "def f(folder, state, buffer):\n"
+              "    open(folder / 'a')\n"
+              "    (folder / 'b.json').read_text()\n"
+              "    pq.read_table(folder / 'c.parquet')\n"
+              "    torch.load(folder / 'model.pt')\n"
+              "    torch.load(io.BytesIO(b''))\n"
+              "    torch.load(Path('model.pt'))\n"
+              "    torch.save(state, buffer)\n"
+              "    frame.to_parquet(folder / 'd.parquet')\n")
+    assert rule_hits(file_io, source, tmp_path) == [
         "open()", ".read_text()", "pq.read_table()", "torch.load() of a path", "torch.load() of a path", ".to_parquet()"]
 
 
