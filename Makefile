@@ -33,8 +33,11 @@ $(STAMP): $(PY) pyproject.toml
 
 install: $(STAMP)
 
+# the suite in TEST_WORKERS processes (pytest-xdist), one torch thread each: the tests are single-threaded,
+# so two cores run it in about half the time (TEST_WORKERS=0: in this process, as plain pytest does)
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist worksteal) tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check ncactl tests benchmarks

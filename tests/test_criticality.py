@@ -238,7 +238,9 @@ def test_single_active_site_is_finite(normalisation):
 @pytest.mark.parametrize("normalisation", ["ratio", "pearson"])
 @pytest.mark.parametrize("fit_max", [1.0, 3.0])  # the one-point and the least-squares branch
 def test_correlation_length_gradcheck(normalisation, fit_max):
-    x, _ = _ar_field(6, 2, 6, 2.0, _gen(7))
+    # 3 frames of 2 x 6 x 6: C(1..3) stays well above the floor (0.5-0.85), so both fit branches
+    # run; gradcheck's cost is linear in the 216 inputs (6 frames took twice as long, same branches)
+    x, _ = _ar_field(3, 2, 6, 2.0, _gen(7))
     x = x.clone().requires_grad_(True)
     # Exact gradient of the returned value: weights must move with C (detach_weights=False).
     kwargs = dict(normalisation=normalisation, fit_max=fit_max, detach_weights=False)

@@ -28,7 +28,9 @@ from ncactl.specs import deep_merge, load_experiments
 from ncactl.store import CODE_VERSION, RENAMED_COLUMNS, Store, mirror_to_mlflow
 from tests.test_protocol import CHILD_ENV, NCACTL, TINY_FILE, run_ncactl
 
-SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 40}}})
+SLOWER = deep_merge(TINY_FILE, {"defaults": {"ddqn": {"steps": 20}}})
+"""Jobs of ~1-2 s (20 DDQN steps; 40 took twice as long for nothing these tests check): long enough
+that a signal polled every 50 ms lands mid-protocol."""
 JOBS = 8  # table2: four variants x two seeds
 
 
@@ -107,7 +109,7 @@ def test_a_signal_mid_protocol_stores_no_failure_and_the_rerun_runs_exactly_the_
     sent = time.time()
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130, stderr
-    assert time.time() - sent < 30, "queued jobs must not start after the signal"  # a job takes ~5 s here
+    assert time.time() - sent < 30, "the protocol must stop at once"
     assert "Traceback" not in stderr
     match = re.search(r"interrupted: (\d+) done, (\d+) not started", stderr)
     assert match, stderr
