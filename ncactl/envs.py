@@ -5,22 +5,18 @@ stored start state, run K steps from it, put the reached state back, replace fin
 fresh resets) and section 5 (evaluate a whole ES population at once on vectorised environments,
 see also docs/design.md "Performance design").
 
-- ``ENV_INFO`` / ``make_env``: the two supported gymnasium ids with their sizes, step caps,
-  observation scales and success thresholds. CartPole-v1 is made with ``max_episode_steps=2000``
-  (gymnasium's default is 500); LunarLander-v3 has 4 discrete actions.
+- ``make_env``: a supported gymnasium id (its facts: :mod:`ncactl.env_facts`), truncated after
+  ``max_steps``. CartPole-v1 is made with ``max_episode_steps=2000`` (gymnasium's default is 500).
 - ``EnvPool``: CartPole keeps one gymnasium env and a stored state per slot (its state is
   settable); every other env keeps one live gymnasium instance per slot (Box2D state is not
   settable). Both give the same transitions for the same actions and reset seeds.
 - ``make_batched_env``: ``n`` episodes stepped together without autoreset. CartPole uses a numpy
   step of gymnasium's own equations (same expression order, so results are bitwise equal);
   others step a list of gymnasium envs in a loop.
-- ``AutoresetFilter``: drops the NEXT_STEP autoreset steps of gymnasium vector envs, which are
-  resets with reward 0 and must never enter a replay memory.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol
 
 import gymnasium as gym
@@ -29,82 +25,9 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.utils import seeding
 from gymnasium.wrappers import TimeLimit
 
-from ncactl.specs import ENV_SHAPES
+from ncactl.env_facts import BANDIT, CARTPOLE, DEFAULT_MAX_STEPS, env_info
 
-CARTPOLE = "CartPole-v1"
-LUNARLANDER = "LunarLander-v3"
-BANDIT = "ContextualBandit-v0"
-DEFAULT_MAX_STEPS = 2000
 _SEED_BOUND = 2**32  # reset seeds are drawn in [0, 2**32)
-
-
-def _frozen(values: list[float]) -> np.ndarray:
-    array = np.asarray(values, dtype=np.float32)
-    array.setflags(write=False)
-    return array
-
-
-@dataclass(frozen=True, eq=False)  # eq=False: ndarray fields make == ambiguous
-class EnvInfo:
-    """Static facts about one supported environment.
-
-    Attributes:
-        obs_dim: observation size.
-        n_actions: number of discrete actions.
-        max_steps: default episode cap (docs/method.md section 4: validation runs up to 2000 steps).
-        obs_scale: float32 [obs_dim], read-only. Divide an observation by it
-            (``scale_observation``) so typical values lie roughly in [-1, 1].
-        success_low: score counted as "training propensity" success (CartPole 150, Lunar 100).
-        success_high: score counted as policy success (CartPole 500, LunarLander 200).
-        score: what an episode's score is: ``"steps"`` survived or episode ``"return"``.
-    """
-
-    obs_dim: int
-    n_actions: int
-    max_steps: int
-    obs_scale: np.ndarray
-    success_low: float
-    success_high: float
-    score: str
-
-
-# Observation scales: the 99-99.9th percentile of |obs| over 300 random-action episodes and 20
-# episodes of a noisy balancing controller (CartPole), 100 random and 60 heuristic / noisy
-# heuristic episodes (LunarLander), rounded. CartPole: x and theta use the termination bounds
-# 2.4 m and 12 deg = 0.2095 rad; |xdot| q99.9 = 1.8 (max 2.0), |thetadot| q99.9 = 2.7 (max 3.1).
-# LunarLander: |x| <= 1.0; y starts near 1.4 (max 1.6); |vx|, |vy| q99 ~ 1.5; |angle| q99 1.7
-# on random episodes, < 0.5 when controlled; |angular velocity| q99 2.5; legs are 0/1 flags.
-# (Variengien et al. multiplied CartPole observations by [2.0, 0.25, 4.0, 0.15] instead, which
-# maps the same ranges to about [-4.8, 4.8] x [-0.5, 0.5] x [-0.84, 0.84] x [-0.45, 0.45].)
-ENV_INFO: dict[str, EnvInfo] = {
-    CARTPOLE: EnvInfo(
-        obs_dim=ENV_SHAPES[CARTPOLE][0],
-        n_actions=ENV_SHAPES[CARTPOLE][1],
-        max_steps=DEFAULT_MAX_STEPS,
-        obs_scale=_frozen([2.4, 2.0, 0.2095, 3.0]),
-        success_low=150.0,
-        success_high=500.0,
-        score="steps",
-    ),
-    LUNARLANDER: EnvInfo(
-        obs_dim=ENV_SHAPES[LUNARLANDER][0],
-        n_actions=ENV_SHAPES[LUNARLANDER][1],
-        max_steps=DEFAULT_MAX_STEPS,
-        obs_scale=_frozen([1.0, 1.5, 1.5, 1.5, 1.5, 2.5, 1.0, 1.0]),
-        success_low=100.0,
-        success_high=200.0,
-        score="return",
-    ),
-    BANDIT: EnvInfo(
-        obs_dim=ENV_SHAPES[BANDIT][0],
-        n_actions=ENV_SHAPES[BANDIT][1],
-        max_steps=1,
-        obs_scale=_frozen([1.0, 1.0, 1.0, 1.0]),
-        success_low=0.5,
-        success_high=0.9,
-        score="return",
-    ),
-}
 
 
 class ContextualBandit(gym.Env):
@@ -129,15 +52,6 @@ class ContextualBandit(gym.Env):
 
 
 gym.register(id=BANDIT, entry_point=ContextualBandit)
-
-
-def env_info(env_id: str) -> EnvInfo:
-    """Return the ``EnvInfo`` of ``env_id``; ValueError for an unsupported id."""
-    try:
-        return ENV_INFO[env_id]
-    except KeyError:
-        known = ", ".join(sorted(ENV_INFO))
-        raise ValueError(f"unknown environment {env_id!r}; supported: {known}") from None
 
 
 def scale_observation(env_id: str, obs: np.ndarray) -> np.ndarray:
@@ -238,10 +152,6 @@ class EnvPool:
         slot = int(self._rng.integers(self.size))
         return slot, self._obs[slot].copy()
 
-    def observation(self, slot: int) -> np.ndarray:
-        """A copy of slot ``slot``'s current observation, float32 [obs_dim]."""
-        return self._obs[slot].copy()
-
     def step(self, slot: int, action: int) -> tuple[np.ndarray, float, bool, bool]:
         """Advance slot ``slot`` by one step; reset it if the episode ended.
 
@@ -340,7 +250,35 @@ def make_batched_env(
     return BatchedGymEnv(env_id, n, max_steps)
 
 
-class BatchedCartPole:
+class _Episodes:
+    """The per-episode bookkeeping of both batched envs: ``alive``, ``terminated``, ``length``,
+    ``score`` [n] (see ``BatchedEnv``)."""
+
+    def __init__(self, n: int, max_steps: int) -> None:
+        self.n = n
+        self.max_steps = max_steps
+        self.alive = np.zeros(n, dtype=bool)
+        self.terminated = np.zeros(n, dtype=bool)
+        self.length = np.zeros(n, dtype=np.int64)
+        self.score = np.zeros(n, dtype=np.float64)
+
+    def _begin(self, seeds: list[int] | np.ndarray) -> list[int]:
+        """Check that there is one seed per episode and start every episode at step 0.
+
+        Returns:
+            the seeds as ints [n].
+        """
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.n:
+            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
+        self.alive[:] = True
+        self.terminated[:] = False
+        self.length[:] = 0
+        self.score[:] = 0.0
+        return seeds
+
+
+class BatchedCartPole(_Episodes):
     """CartPole-v1 for ``n`` episodes in numpy; bitwise equal to gymnasium's ``CartPoleEnv``.
 
     The step repeats ``CartPoleEnv.step``'s expressions in the same order on float64 arrays
@@ -350,8 +288,7 @@ class BatchedCartPole:
     """
 
     def __init__(self, n: int, max_steps: int = DEFAULT_MAX_STEPS) -> None:
-        self.n = n
-        self.max_steps = max_steps
+        super().__init__(n, max_steps)
         ref = CartPoleEnv()
         if ref.kinematics_integrator != "euler":
             raise ValueError("BatchedCartPole implements the Euler integrator only")
@@ -366,22 +303,11 @@ class BatchedCartPole:
         self._x_threshold = ref.x_threshold
         ref.close()
         self._state = np.zeros((4, n), dtype=np.float64)  # rows: x, x_dot, theta, theta_dot
-        self.alive = np.zeros(n, dtype=bool)
-        self.terminated = np.zeros(n, dtype=bool)
-        self.length = np.zeros(n, dtype=np.int64)
-        self.score = np.zeros(n, dtype=np.float64)
 
     def reset(self, seeds: list[int] | np.ndarray) -> np.ndarray:
         """Reset episode i with ``seeds[i]``; returns obs float32 [n, 4]."""
-        seeds = [int(s) for s in seeds]
-        if len(seeds) != self.n:
-            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
-        for i, seed in enumerate(seeds):
+        for i, seed in enumerate(self._begin(seeds)):
             self._state[:, i] = seeding.np_random(seed)[0].uniform(-0.05, 0.05, size=(4,))
-        self.alive[:] = True
-        self.terminated[:] = False
-        self.length[:] = 0
-        self.score[:] = 0.0
         return self._state.T.astype(np.float32)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -429,7 +355,7 @@ class BatchedCartPole:
         """Nothing to release (kept for the ``BatchedEnv`` interface)."""
 
 
-class BatchedGymEnv:
+class BatchedGymEnv(_Episodes):
     """``n`` gymnasium envs stepped in a loop; finished ones are frozen (no autoreset).
 
     Works for any supported id; used for LunarLander, whose Box2D state cannot be batched.
@@ -437,28 +363,15 @@ class BatchedGymEnv:
     """
 
     def __init__(self, env_id: str, n: int, max_steps: int = DEFAULT_MAX_STEPS) -> None:
-        info = env_info(env_id)
+        super().__init__(n, max_steps)
         self.env_id = env_id
-        self.n = n
-        self.max_steps = max_steps
         self._envs = [make_env(env_id, max_steps) for _ in range(n)]
-        self._obs = np.zeros((n, info.obs_dim), dtype=np.float32)
-        self.alive = np.zeros(n, dtype=bool)
-        self.terminated = np.zeros(n, dtype=bool)
-        self.length = np.zeros(n, dtype=np.int64)
-        self.score = np.zeros(n, dtype=np.float64)
+        self._obs = np.zeros((n, env_info(env_id).obs_dim), dtype=np.float32)
 
     def reset(self, seeds: list[int] | np.ndarray) -> np.ndarray:
         """Reset env i with ``seeds[i]``; returns obs float32 [n, obs_dim]."""
-        seeds = [int(s) for s in seeds]
-        if len(seeds) != self.n:
-            raise ValueError(f"expected {self.n} seeds, got {len(seeds)}")
-        for i, (env, seed) in enumerate(zip(self._envs, seeds, strict=True)):
+        for i, (env, seed) in enumerate(zip(self._envs, self._begin(seeds), strict=True)):
             self._obs[i] = env.reset(seed=seed)[0]
-        self.alive[:] = True
-        self.terminated[:] = False
-        self.length[:] = 0
-        self.score[:] = 0.0
         return self._obs.copy()
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -481,33 +394,3 @@ class BatchedGymEnv:
         """Close the gymnasium envs."""
         for env in self._envs:
             env.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# Autoreset safety for gymnasium vector envs
-# ---------------------------------------------------------------------------------------------
-
-
-class AutoresetFilter:
-    """Marks which steps of a NEXT_STEP-autoreset gymnasium vector env are real transitions.
-
-    In NEXT_STEP mode the step after a terminated/truncated step ignores the action and returns
-    a fresh reset with reward 0: that (obs, action, reward, next_obs) is not a transition. Call
-    once per ``vector_env.step`` with its terminated/truncated flags.
-
-    Args:
-        n: number of sub-environments.
-    """
-
-    def __init__(self, n: int) -> None:
-        self._prev_done = np.zeros(n, dtype=bool)
-
-    def reset(self) -> None:
-        """Forget the previous step (call after ``vector_env.reset``)."""
-        self._prev_done[:] = False
-
-    def __call__(self, terminated: np.ndarray, truncated: np.ndarray) -> np.ndarray:
-        """Return bool [n]: True where this step is a real transition, False on autoreset."""
-        valid = ~self._prev_done
-        self._prev_done = np.logical_or(terminated, truncated)
-        return valid

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import torch
 
 from ncactl import criticality
-from ncactl.nca import NCA, Params
-from ncactl.pretrain import build_nca, xi_of, xi_record
+from ncactl.nca import NCA, Params, build_nca
+from ncactl.pretrain import xi_of, xi_record
 from ncactl.reach import input_reach
 from ncactl.seeding import torch_generator
 from ncactl.specs import PretrainSpec, RunSpec
@@ -75,8 +75,7 @@ def measure(params: Params, nca: NCA, spec: PretrainSpec, seed: int) -> dict[str
 
 def measure_state(spec: RunSpec, seed: int, state: dict[str, torch.Tensor]) -> dict[str, float]:
     """:func:`measure` of stored weights (a pre-training's ``state``) of the run spec's NCA."""
-    nca = build_nca(spec, seed)
-    nca.params.load_state_dict(state)
+    nca = build_nca(spec, seed, state)
     return measure(nca.stacked(), nca, spec.pretrain, seed)
 
 

@@ -9,7 +9,8 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from ncactl import ddqn, records
 from ncactl.ddqn import epsilon, polyak, td_targets, train_ddqn
-from ncactl.envs import ENV_INFO, EnvPool
+from ncactl.env_facts import ENV_INFO
+from ncactl.envs import EnvPool
 from ncactl.nca import NCA, random_lattices
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import EVAL_SEED_OFFSET
@@ -26,7 +27,7 @@ def gen(seed: int) -> torch.Generator:
 
 def fresh_state(spec, seed: int = 0) -> dict[str, torch.Tensor]:
     nca = NCA(spec.nca, 4, 2, gen(seed))
-    return {k: v.detach().clone() for k, v in nca.params.items()}
+    return nca.snapshot()
 
 
 def inputs(spec, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -143,9 +144,10 @@ def test_loop_logs_and_validates_on_schedule(tiny_spec):
     assert [s for s, v in calls if records.VALIDATION_SCORE in v] == [3, 6] == result.curve_steps
     assert [v[records.VALIDATION_SCORE] for _, v in calls if records.VALIDATION_SCORE in v] == result.curve_scores
     assert len(result.evals) == 2 * d.validate_episodes
-    for _step, _episode, seed, score, length in result.evals:
-        assert seed >= EVAL_SEED_OFFSET  # never a training seed
-        assert 1 <= length <= tiny_spec.env.max_steps and score == length  # CartPole: steps survived
+    assert [(row.step, row.episode) for row in result.evals] == [(s, e) for s in (3, 6) for e in range(d.validate_episodes)]
+    for row in result.evals:
+        assert row.env_seed >= EVAL_SEED_OFFSET  # never a training seed
+        assert 1 <= row.length <= tiny_spec.env.max_steps and row.score == row.length  # CartPole: steps survived
     assert set(result.state) == set(result.best_state) == set(fresh_state(tiny_spec))
     assert result.nonfinite_replaced == 0
 
@@ -153,12 +155,12 @@ def test_loop_logs_and_validates_on_schedule(tiny_spec):
 def test_lunarlander_runs_with_returns_as_scores(make_spec):
     spec = make_spec({"env": {"id": "LunarLander-v3"}, "nca": {"height": 8, "width": 8},
                       "ddqn": {"env_pool": 2, "steps": 3}})
-    start = {k: v.detach().clone() for k, v in NCA(spec.nca, 8, 4, gen(0)).params.items()}
+    start = NCA(spec.nca, 8, 4, gen(0)).snapshot()
     result = train_ddqn(spec, 0, start)
     assert result.curve_steps == [3]
-    scores = [e[3] for e in result.evals]
-    assert all(1 <= e[4] <= spec.env.max_steps for e in result.evals)
-    assert any(s != e[4] for s, e in zip(scores, result.evals, strict=True))  # a return, not a length
+    scores = [e.score for e in result.evals]
+    assert all(1 <= e.length <= spec.env.max_steps for e in result.evals)
+    assert any(e.score != e.length for e in result.evals)  # a return, not a length
     assert result.curve_scores == [pytest.approx(sum(scores) / len(scores))]
 
 
@@ -232,7 +234,7 @@ def test_absurd_learning_rate_raises_training_diverged(make_spec, lr):
 
 def test_nan_in_the_initial_state_raises_training_diverged(make_spec, arch):
     spec = make_spec({"nca": arch})
-    state = {k: v.detach().clone() for k, v in NCA(spec.nca, 4, 2, gen(0)).params.items()}
+    state = NCA(spec.nca, 4, 2, gen(0)).snapshot()
     name = "readout_b" if arch["post_process"] else "update_b"
     state[name][0] = float("nan")
     with pytest.raises(records.TrainingDiverged):
