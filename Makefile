@@ -8,7 +8,7 @@ SCALE  ?= full
 RESULTS ?= $(if $(filter smoke,$(SCALE)),results-smoke,results)
 WORKERS ?= 2
 # the report goes where `ncactl report` puts it: <results>/report at scale full,
-# <results>/scales/<scale>/report at any other (ncactl/report_command.py, report_folder)
+# <results>/scales/<scale>/report at any other (ncactl/store.py, Store.report_folder)
 STAMP  := $(VENV)/.installed
 # PORTABLE=1: MKL and oneDNN run their AVX2 code paths (ncactl/machine.py PORTABLE_KERNELS), which
 # gave the same bytes with ATen's AVX2 and AVX-512 kernels: reproducible on any x86-64 CPU with
@@ -33,8 +33,11 @@ $(STAMP): $(PY) pyproject.toml
 
 install: $(STAMP)
 
+# the suite in TEST_WORKERS processes (pytest-xdist), one torch thread each: the tests are single-threaded,
+# so two cores run it in about half the time (TEST_WORKERS=0: in this process, as plain pytest does)
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist worksteal) tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check ncactl tests benchmarks

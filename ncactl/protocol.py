@@ -15,24 +15,29 @@ are abandoned without a trace, and :class:`~ncactl.interrupts.Interrupted` says 
 from __future__ import annotations
 
 import io
-import json
 import multiprocessing
 import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 import torch
 
-from ncactl import interrupts, records
+from ncactl import interrupts, pretrain_success, records
+from ncactl.ddqn import train_ddqn
+from ncactl.envs import env_info
+from ncactl.es import train_es
+from ncactl.evaluate import curve_metrics, run_episodes
 from ncactl.machine import machine_info
-from ncactl.seeding import attempt_seed
-from ncactl.specs import Experiments, RunSpec
+from ncactl.nca import NCA
+from ncactl.options import Device, ProtocolOptions
+from ncactl.pretrain import build_nca, pretrain
+from ncactl.seeding import attempt_seed, episode_seeds, numpy_rng, torch_generator
+from ncactl.specs import Experiments, RunSpec, load_experiments
 from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
 
@@ -89,6 +94,50 @@ def expand(experiments: Experiments, names: list[str], *, scale: str, seeds: int
     return jobs
 
 
+class ProtocolError(RuntimeError):
+    """A protocol that cannot start on this machine (no CUDA GPU for ``--device cuda``)."""
+
+
+def protocol_jobs(experiments: Experiments, names: list[str], options: ProtocolOptions,
+                  stage: str | None = None) -> list[Job]:
+    """The jobs a protocol command runs. ``stage="pretrain"`` (``ncactl pretrain``): a train
+    experiment's jobs only fill the pre-training cache (``Job.cache_only``)."""
+    jobs = expand(experiments, names, scale=options.scale, seeds=options.seeds, seed=options.seed,
+                  variants=list(options.variants) if options.variants else None)
+    return [replace(job, cache_only=stage == "pretrain" and job.spec.stage == "train", device=options.device.value)
+            for job in jobs]
+
+
+def run_protocol(experiments: Experiments | str | Path, names: list[str], options: ProtocolOptions = ProtocolOptions(),
+                 stage: str | None = None, *, on_start: Callable[[list[Job]], None] = lambda jobs: None,
+                 on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+                 progress: records.Progress = records.no_progress) -> ProtocolSummary:
+    """Run the named experiments as ``ncactl train`` (``stage="pretrain"``: ``ncactl pretrain``) does.
+
+    ``experiments``: the parsed spec file, or its path. ``on_start(jobs)`` is called once the jobs
+    are known and the store is writable, before any runs. The MLflow mirror is not brought level
+    here (:func:`ncactl.store.mirror_to_mlflow`, which the CLI calls after, unless ``--no-mlflow``).
+    Example: ``run_protocol("experiments.yaml", ["table3"], ProtocolOptions(scale="smoke", seed=0))``.
+
+    Raises:
+        SpecError: an unknown experiment, variant or scale, or a bad spec file.
+        StoreError: the results directory cannot be written.
+        ProtocolError: ``device`` cuda without a CUDA GPU.
+        interrupts.Interrupted: SIGINT / SIGTERM arrived (:func:`run_jobs`).
+    """
+    if options.device == Device.cuda and not torch.cuda.is_available():
+        raise ProtocolError("--device cuda: no CUDA GPU is available on this machine (torch.cuda.is_available() is False)")
+    if not isinstance(experiments, Experiments):
+        experiments = load_experiments(experiments)
+    jobs = protocol_jobs(experiments, names, options, stage)
+    store = Store(options.results, options.scale)
+    store.ensure_writable()
+    on_start(jobs)
+    return run_jobs(jobs, store, workers=options.workers, backend=options.backend.value,
+                    ray_address=options.ray_address, force=options.force, skip_failed=options.skip_failed,
+                    on_outcome=on_outcome, progress=progress)
+
+
 # ---------------------------------------------------------------------- one job
 
 def _tensor_bytes(payload: dict) -> bytes:
@@ -108,8 +157,6 @@ class PretrainingFailed(RuntimeError):
 def ensure_pretrained(job: Job, store: Store, progress: records.Progress, attempt: int = 0) -> Path:
     """The cache folder of pre-training ``attempt`` of the job (sub-seed ``attempt_seed``), computed
     once per content hash. Its info holds the success measures (:mod:`ncactl.pretrain_success`)."""
-    from ncactl.pretrain import pretrain
-    from ncactl.pretrain_success import measure_state
 
     seed = attempt_seed(job.seed, attempt)
     key = pretrain_key(job.spec, seed)
@@ -119,26 +166,24 @@ def ensure_pretrained(job: Job, store: Store, progress: records.Progress, attemp
             inner = RunRecorder()
             result = pretrain(job.spec, seed, inner.logger("pretrain"), progress, device=job.device)
             info = {"final_xi": result.final_xi, "final_loss": result.final_loss,
-                    "measures": measure_state(job.spec, seed, result.state), "seed": seed,
+                    "measures": pretrain_success.measure_state(job.spec, seed, result.state), "seed": seed,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,
                     "method": job.spec.pretrain.method, "machine": machine_info()}
             cached = store.commit_pretrain(key, _tensor_bytes(result.state), inner.metrics_frame(), info)
     return cached
 
 
-def attempt_info(job: Job, cached: Path, attempt: int) -> dict:
+def attempt_info(job: Job, store: Store, cached: Path, attempt: int) -> dict:
     """A cached attempt's info, judged by the job's success test (``succeeded``, ``criteria``).
 
     Entries cached before the success test existed lack its measures: they are measured here
     from the stored weights (deterministic, the weights untouched) and not written back.
     """
-    from ncactl.pretrain_success import judge, measure_state
-
-    info = json.loads((cached / "info.json").read_text())
+    info = store.pretrain_info(cached)
     if "measures" not in info:
-        state = torch.load(cached / "weights.pt", weights_only=True)
-        info["measures"] = measure_state(job.spec, attempt_seed(job.seed, attempt), state)
-    test = judge(info["measures"], job.spec)
+        state = torch.load(store.pretrain_weights(cached), weights_only=True)
+        info["measures"] = pretrain_success.measure_state(job.spec, attempt_seed(job.seed, attempt), state)
+    test = pretrain_success.judge(info["measures"], job.spec)
     info.update(succeeded=test.succeeded, criteria=test.passed, failures=test.failures(), attempt=attempt)
     return info
 
@@ -164,7 +209,7 @@ def gate(job: Job, store: Store, progress: records.Progress, *, computed: bool =
                   else store.cached_pretrain(pretrain_key(job.spec, attempt_seed(job.seed, attempt))))
         if cached is None:
             return None
-        info = {**attempt_info(job, cached, attempt), "attempts": attempt + 1}
+        info = {**attempt_info(job, store, cached, attempt), "attempts": attempt + 1}
         if info["succeeded"] or not p.gated:
             return cached, info
     if job.spec.stage == "train":
@@ -182,21 +227,17 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
         Method ``none``: the fresh network of the run's ``init`` stream and an empty info; nothing cached.
     """
     if job.spec.pretrain.method == "none":
-        from ncactl.pretrain import build_nca
-
         return {k: v.detach().clone() for k, v in build_nca(job.spec, job.seed).params.items()}, {}
     cached, info = gate(job, store, progress)
-    metrics = pq.read_table(cached / "metrics.parquet").to_pandas()
+    metrics = store.pretrain_metrics(cached)
     recorder.metrics.extend(metrics.itertuples(index=False, name=None))
-    state = torch.load(cached / "weights.pt", weights_only=True)
+    state = torch.load(store.pretrain_weights(cached), weights_only=True)
     return state, info
 
 
 def run_summary(spec: RunSpec, curve_steps: list[int], curve_scores: list[float],
                 pretrain_info: dict) -> dict:
     """Per-run metrics stored in the manifest and read by the report."""
-    from ncactl.evaluate import curve_metrics
-
     summary = curve_metrics(np.asarray(curve_steps), np.asarray(curve_scores), spec.env.id)
     summary.update(env=spec.env.id, arch=spec.arch, pretrain=spec.pretrain.method,
                    control=spec.control if spec.stage == "train" else "none",
@@ -216,15 +257,11 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
     Returns:
         long frame: channel, row, col, value (for the report's Figs. 7 / 15).
     """
-    from ncactl.envs import env_info
-    from ncactl.evaluate import run_episodes
-    from ncactl.nca import NCA
-    from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 
     info = env_info(spec.env.id)
     nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
     nca.params.load_state_dict(state)
-    seeds = episode_seeds(numpy_rng(seed + 7, "eval"), 1, evaluation=True).reshape(1, 1)
+    seeds = episode_seeds(numpy_rng(seed, "lattice_episode"), 1, evaluation=True).reshape(1, 1)
     episode = run_episodes(nca.stacked(), nca, spec.env.id, seeds, min(500, spec.env.max_steps),
                            record_frames=True)
     lattice = episode.frames[-1].numpy()
@@ -243,10 +280,7 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         if spec.stage == "pretrain":
             summary = run_summary(spec, [], [], info)
         else:
-            if spec.control == "ddqn":
-                from ncactl.ddqn import train_ddqn as train
-            else:
-                from ncactl.es import train_es as train
+            train = train_ddqn if spec.control == "ddqn" else train_es
             result = train(spec, job.seed, state, recorder.logger("train"), progress, device=job.device)
             for step, episode, env_seed, score, length in result.evals:
                 recorder.add_eval("validation", step, episode, env_seed, score, length)

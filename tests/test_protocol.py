@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -99,13 +100,28 @@ def test_run_folders_are_complete_and_the_tree_reads_as_one_dataset(tiny_file: P
     assert not list(store.runs.rglob(".tmp-*"))
 
 
-def test_shared_pretraining_is_computed_once(tiny_file: Path, tmp_path: Path) -> None:
+def test_shared_pretraining_is_computed_once(tiny_file: Path, tmp_path: Path, monkeypatch) -> None:
+    """table5's ddqn and es share one explicit pre-training (the pre-training key leaves out the
+    control); table3's implicit one is another. Counted: the cache listing alone would look the
+    same had the second job pre-trained again."""
+    from ncactl import protocol
+
+    calls: list[tuple[str, int]] = []
+    real = protocol.pretrain
+
+    def counted(spec, seed, *args, **kwargs):
+        calls.append((spec.pretrain.method, seed))
+        return real(spec, seed, *args, **kwargs)
+
+    monkeypatch.setattr(protocol, "pretrain", counted)
     store = Store(tmp_path / "results")
     experiments = load_experiments(tiny_file)
-    run_jobs(expand(experiments, ["table3"], scale="full", variants=["implicit"]), store)
-    cached = sorted(p.name for p in store.cache.iterdir())
-    run_jobs(expand(experiments, ["table2"], scale="full", variants=["new"]), store)  # same pre-training
-    assert sorted(p.name for p in store.cache.iterdir()) == cached
+    first = run_jobs(expand(experiments, ["table5"], scale="full", seed=0), store)  # in this process
+    assert first.count("done") == 2 and calls == [("explicit", 0)]
+    assert run_jobs(expand(experiments, ["table5"], scale="full", seed=0), store, force=True).count("done") == 2
+    run_jobs(expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"]), store)
+    assert calls == [("explicit", 0), ("implicit", 0)]  # forced reruns take the cached weights
+    assert len(list(store.cache.iterdir())) == 2
 
 
 def test_pretrain_of_a_train_experiment_fills_the_cache_and_writes_no_run_folder(tiny_file: Path, tmp_path: Path) -> None:
@@ -225,6 +241,40 @@ def trained_run(tiny_file: Path, tmp_path: Path) -> Path:
     return store.run_folders()[0]
 
 
+@pytest.mark.parametrize("weights", ["final", "best"])
+def test_a_reloaded_model_reproduces_its_stored_validation_scores(trained_run: Path, weights: str) -> None:
+    """Save / load round trip: model.pt's final weights are the last validation point's, its best
+    weights the best point's (the first of the highest mean); replayed on the stored env seeds they
+    score exactly what evals.parquet holds."""
+    from ncactl.commands.evaluation import load_controller
+    from ncactl.evaluate import run_episodes
+
+    evals = read_run(trained_run)["evals"]
+    means = evals.groupby("step")["score"].mean()
+    step = means.index[-1] if weights == "final" else means.idxmax()
+    stored = evals[evals["step"] == step].sort_values("episode")
+    spec, nca = load_controller(trained_run, weights)
+    with torch.no_grad():
+        replay = run_episodes(nca.stacked(), nca, spec.env.id, stored["env_seed"].to_numpy().reshape(-1, 1),
+                              spec.env.max_steps)
+    assert replay.score[:, 0].tolist() == stored["score"].tolist()
+    assert replay.length[:, 0].tolist() == stored["length"].tolist()
+
+
+def test_run_protocol_is_callable_without_the_cli(tiny_file: Path, tmp_path: Path) -> None:
+    from ncactl.options import ProtocolOptions
+    from ncactl.protocol import run_protocol
+
+    started = []
+    options = ProtocolOptions(results=tmp_path / "r", scale="smoke", seed=1, variants=("implicit",))
+    summary = run_protocol(tiny_file, ["table3"], options, on_start=started.append)
+    assert summary.count("done") == 1 and [job.name for job in started[0]] == ["table3@smoke/implicit/seed=1"]
+    assert run_protocol(load_experiments(tiny_file), ["table3"], options).count("skipped") == 1
+    cached = run_protocol(tiny_file, ["table5"], ProtocolOptions(results=tmp_path / "r", seed=0), stage="pretrain")
+    assert [o.status for o in cached.outcomes] == ["done", "skipped"]  # ddqn and es share one pre-training
+    assert Store(tmp_path / "r").run_folders() == []  # a train experiment's pre-training fills the cache only
+
+
 @pytest.mark.parametrize("args, choices", [
     (["evaluate", "{run}", "--weights", "bogus"], ["final", "best"]),
     (["criticality", "reach", "{run}", "--weights", "bogus"], ["final", "best"]),
@@ -275,9 +325,12 @@ def test_an_unwritable_gif_path_exits_2_before_any_episode_runs(trained_run: Pat
 
 
 def test_help_lists_every_command() -> None:
-    result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120"})
-    for command in ("pretrain", "train", "evaluate", "ablate", "report", "criticality"):
-        assert command in result.output
+    """Each command is a row of the help's command panel (a substring test could not fail for
+    "train", which "pretrain" contains)."""
+    result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120", "COLUMNS": "120"})
+    assert result.exit_code == 0, result.output
+    listed = re.findall(r"^\W*([a-z]+)\s{2,}\S", result.output.split("Commands")[1], flags=re.MULTILINE)
+    assert listed == ["pretrain", "train", "ablate", "evaluate", "report", "sync", "criticality"], result.output
 
 
 def test_each_scale_has_its_own_run_tree_and_shares_the_pretrain_cache(tiny_file: Path, tmp_path: Path) -> None:
