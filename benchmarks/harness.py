@@ -20,6 +20,8 @@ from typing import Any
 
 import torch
 
+from ncactl.store import atomic_write
+
 
 @dataclass(frozen=True)
 class Timing:
@@ -225,6 +227,4 @@ def write_json(results: list[Result], machine: dict[str, Any], path: Path,
     if details:
         data["_details"] = details
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2, default=float) + "\n"))

@@ -12,8 +12,8 @@ All three share the lattice pool and the bound penalty and run N NCA steps per t
   is not trained in this stage. Option (ours, ``explicit_task_weight`` > 0): the implicit loss,
   run on from the recorded lattices, is added with that weight and the post-process is trained,
   because ``1/xi`` alone teaches the NCA to shut its inputs out (``ncactl criticality reach``).
-- ``explicit-target`` (ours): as ``explicit``, with the loss ``(log xi - log xi*)^2`` toward
-  ``xi* = xi_target_fraction x min(H, W)`` in place of ``1/xi``.
+- ``explicit-target`` (ours): as ``explicit``, with the loss ``mean_r (C(r) - exp(-r / xi*))^2``,
+  ``xi* = xi_target_fraction x min(H, W)``, in place of ``1/xi``.
 
 Every method logs its loss per step and the correlation length xi of the current NCA every
 ``xi_every`` steps, measured by one fixed protocol (:func:`measure_xi`) so the methods compare.
@@ -22,7 +22,6 @@ Whether a pre-training succeeded is judged on its weights afterwards (:mod:`ncac
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -115,10 +114,13 @@ def measure_xi(params: Params, nca: NCA, spec: PretrainSpec, seed: int, lattices
 
 
 def explicit_loss(frames: Tensor, spec: PretrainSpec, xi_target: float | None = None) -> Tensor:
-    """``1/xi`` of the recorded frames [T, B*(C-1), H, W] (0-dim), or ``(log xi - log xi_target)^2``.
+    """``1/xi`` of the recorded frames [T, B*(C-1), H, W] (0-dim), or, with ``xi_target``, the
+    mean over r >= 1 of ``(C(r) - exp(-r / xi_target))^2``.
 
-    ``xi_target`` (method ``explicit-target``, ours) pulls xi to a finite length inside the lattice
-    from both sides; ``1/xi`` only ever rewards a longer xi, up to a flat C(r) at the fit's cap.
+    ``xi_target`` (method ``explicit-target``, ours) asks for the whole profile of a finite xi
+    inside the lattice: ``1/xi`` only ever rewards a longer xi, up to a flat C(r) at the fit's cap,
+    and a target on the fitted xi alone was met by a profile that rises after r = 1 (measured:
+    anchored-fit xi 2.5, reference xi at the cap, C(1) - C(L/2) = -0.34).
 
     While no point of C(r) lies above the fit's floor (a fresh NCA is the identity, so only the
     clamped input cells move), ``1/xi`` is flat with zero gradient. The loss then falls back to
@@ -134,9 +136,11 @@ def explicit_loss(frames: Tensor, spec: PretrainSpec, xi_target: float | None = 
     r, c = criticality.correlation_profile(frames, remove_spatial_mean=spec.remove_spatial_mean)
     kappa = criticality.fit_inverse_correlation_length(r, c, fit_max=spec.fit_max, floor=spec.xi_floor,
                                                        anchored=spec.explicit_fit == "anchored")
+    if xi_target is not None:
+        return (c[1:] - torch.exp(-r[1:] / xi_target)).square().mean()
     if c[1].detach() <= spec.xi_floor:
         return kappa.detach() + 1.0 - c[1]
-    return kappa if xi_target is None else (torch.log(kappa) + math.log(xi_target)).square()
+    return kappa
 
 
 def mean_target_loss(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, positions: Tensor,

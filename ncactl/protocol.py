@@ -29,14 +29,13 @@ import torch
 
 from ncactl import interrupts, pretrain_success, records
 from ncactl.ddqn import train_ddqn
-from ncactl.envs import env_info
 from ncactl.es import train_es
 from ncactl.evaluate import curve_metrics, run_episodes
 from ncactl.machine import machine_info
-from ncactl.nca import NCA
+from ncactl.nca import build_nca
 from ncactl.options import Device, ProtocolOptions
-from ncactl.pretrain import build_nca, pretrain
-from ncactl.seeding import attempt_seed, episode_seeds, numpy_rng, torch_generator
+from ncactl.pretrain import pretrain
+from ncactl.seeding import attempt_seed, episode_seeds, numpy_rng
 from ncactl.specs import Experiments, RunSpec, load_experiments
 from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
 
@@ -227,7 +226,7 @@ def pretrained_state(job: Job, store: Store, recorder: RunRecorder,
         Method ``none``: the fresh network of the run's ``init`` stream and an empty info; nothing cached.
     """
     if job.spec.pretrain.method == "none":
-        return {k: v.detach().clone() for k, v in build_nca(job.spec, job.seed).params.items()}, {}
+        return build_nca(job.spec, job.seed).snapshot(), {}
     cached, info = gate(job, store, progress)
     metrics = store.pretrain_metrics(cached)
     recorder.metrics.extend(metrics.itertuples(index=False, name=None))
@@ -258,9 +257,7 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
         long frame: channel, row, col, value (for the report's Figs. 7 / 15).
     """
 
-    info = env_info(spec.env.id)
-    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(seed, "init"))
-    nca.params.load_state_dict(state)
+    nca = build_nca(spec, seed, state)
     seeds = episode_seeds(numpy_rng(seed, "lattice_episode"), 1, evaluation=True).reshape(1, 1)
     episode = run_episodes(nca.stacked(), nca, spec.env.id, seeds, min(500, spec.env.max_steps),
                            record_frames=True)

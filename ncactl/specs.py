@@ -104,7 +104,8 @@ class NCASpec(Spec):
 class PretrainSpec(Spec):
     method: Literal["none", "standard", "implicit", "explicit", "explicit-target"] = Field(
         "implicit", description="docs/method.md section 3; none: no pre-training (a fresh network, e.g. the mlp control); "
-                                "explicit-target (ours): explicit's driven record, its xi pulled to xi_target_fraction x L")
+                                "explicit-target (ours): explicit's driven record, its C(r) matched to exp(-r / xi*), "
+                                "xi* = xi_target_fraction x L")
     steps: int = Field(1000, ge=0, description="pre-training optimisation steps")
     batch: int = Field(32, ge=1, description="lattices per step")
     pool_size: int = Field(256, ge=1, description="lattice pool size P")
@@ -125,8 +126,8 @@ class PretrainSpec(Spec):
                     "> 0 also trains the post-process: maximising xi alone shuts the inputs out (reach R^2 0.019)")
     xi_target_fraction: float = Field(
         0.35, gt=0.0, le=1.0, json_schema_extra=ADDED,
-        description="explicit-target: the correlation length the loss (log xi - log xi*)^2 aims at, as a fraction of "
-                    "min(H, W) (ours; inside the success test's window, where 1/xi drives xi to the fit's cap)")
+        description="explicit-target: xi* of the target profile exp(-r / xi*) the loss matches C(r) to, as a fraction "
+                    "of min(H, W) (ours; inside the success test's window, where 1/xi drives xi to the fit's cap)")
     xi_floor: float = Field(0.01, gt=0.0, lt=1.0, description="C(r) below this is noise and left out of the fit")
     xi_every: int = Field(25, ge=1, description="log xi every this many steps (xi needs its own rollout)")
     xi_success: float = Field(1.5, gt=0.0, description="success test: the final xi must exceed this (the xi floor)")

@@ -30,7 +30,7 @@ import sys
 import time
 import uuid
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -155,8 +155,13 @@ def write_parquet(frame: pd.DataFrame | pa.Table, path: Path, schema: pa.Schema 
     half-written), in the store's schema (:func:`store_schema`)."""
     table = frame if isinstance(frame, pa.Table) else pa.Table.from_pandas(frame, schema=schema, preserve_index=False)
     table = store_schema(table)
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """``write`` a file at a unique dot-named temporary sibling, then rename it to ``path`` (never half-written)."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    pq.write_table(table, tmp)
+    write(tmp)
     os.replace(tmp, path)
 
 
@@ -254,9 +259,7 @@ def final_of(temporary: Path) -> Path:
 
 
 def write_json(data: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n"))
 
 
 @dataclass

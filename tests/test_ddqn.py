@@ -193,9 +193,9 @@ def test_stored_transitions_follow_cartpole_physics(make_spec, monkeypatch):
     (the autoreset step of a vector env, or a pool slot read after its reset) would not be. The
     done flag must be the physics' termination, and no transition may start from a fallen pole.
     """
-    # episodes capped at 12 steps and exploration for half the run: both kinds of episode end occur
-    spec = make_spec({"env": {"max_steps": 12},
-                      "ddqn": {"steps": 60, "env_pool": 2, "validate_every": 1000, "eps_steps": 30}})
+    # episodes capped at 20 steps and exploring all run: random episodes both fall and reach the cap
+    spec = make_spec({"env": {"max_steps": 20},
+                      "ddqn": {"steps": 100, "env_pool": 2, "validate_every": 1000, "eps_steps": 100}})
     stored: list[tuple] = []
     truncations: list[bool] = []
     add, env_step = ReplayMemory.add, EnvPool.step

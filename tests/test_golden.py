@@ -35,6 +35,7 @@ GOLDEN_FILE = deep_merge(TINY_FILE, {
 GOLDEN = {
     # (CODE_VERSION, torch version): sha256 of the metrics and evals of every run folder
     ("0.3.0", "2.13.0"): "2e2badfb5cd0f63bb9598b1a9a4152ec76d88de03ed1b43ed07152983f9c49f6",
+    ("0.4.0", "2.13.0"): "f5cc8e625d6e1915dabb292738d334322a2a0ae06f6f6006d295cad72d6d8cf5",
 }
 
 

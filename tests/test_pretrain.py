@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from ncactl import pretrain as pretrain_module
 from ncactl import records
-from ncactl.nca import flat_index, random_lattices, read_outputs
+from ncactl.nca import build_nca, flat_index, random_lattices, read_outputs
 from ncactl.pretrain import (
     POST_PROCESS_PARAMS,
-    build_nca,
     explicit_loss,
     mean_target_loss,
     measure_xi,
@@ -228,23 +229,22 @@ def correlated_frames(seed: int = 0) -> torch.Tensor:
     return smooth.view(16, 6, 8, 8)
 
 
-def test_explicit_target_loss_is_the_squared_log_ratio_of_xi_to_its_target(make_spec):
-    from ncactl.pretrain import explicit_loss
+def test_explicit_target_loss_matches_the_profile_to_an_exponential_of_the_target_xi(make_spec):
+    from ncactl import criticality
 
     p = make_spec({"pretrain": {"method": "explicit-target"}}).pretrain
     frames = correlated_frames().requires_grad_(True)
-    kappa = explicit_loss(frames, p)  # 1/xi, the thesis's loss
-    xi = 1.0 / float(kappa)
-    assert 0.5 < xi < 8.0
-    assert float(explicit_loss(frames, p, xi_target=xi)) == pytest.approx(0.0, abs=1e-10)
-    at_twice = explicit_loss(frames, p, xi_target=2.0 * xi)
-    assert float(at_twice) == pytest.approx(float(torch.log(torch.tensor(2.0))) ** 2, rel=1e-5)
-    # below its target the loss falls as xi grows, as 1/xi does; above it, the sign turns
-    (grad_below,) = torch.autograd.grad(at_twice, frames)
-    (grad_inverse,) = torch.autograd.grad(explicit_loss(frames, p), frames)
-    (grad_above,) = torch.autograd.grad(explicit_loss(frames, p, xi_target=0.5 * xi), frames)
-    assert float((grad_below * grad_inverse).sum()) > 0
-    assert float((grad_above * grad_inverse).sum()) < 0
+    r, c = criticality.correlation_profile(frames.detach(), remove_spatial_mean=p.remove_spatial_mean)
+    for xi_target in (1.0, 2.5, 6.0):
+        by_hand = sum((float(c[i]) - math.exp(-float(r[i]) / xi_target)) ** 2 for i in range(1, len(r))) / (len(r) - 1)
+        assert float(explicit_loss(frames.detach(), p, xi_target=xi_target)) == pytest.approx(by_hand, rel=1e-5)
+    # a longer target asks for more correlation at r = 1: the gradient raises C(1) as 1/xi's does
+    (toward_longer,) = torch.autograd.grad(explicit_loss(frames, p, xi_target=20.0), frames)
+    (inverse,) = torch.autograd.grad(explicit_loss(frames, p), frames)
+    assert float((toward_longer * inverse).sum()) > 0
+    # uncorrelated noise is further from a target of a few cells than the smoothed record
+    white = torch.randn(16, 6, 8, 8, generator=torch.Generator().manual_seed(5))
+    assert float(explicit_loss(white, p, xi_target=2.5)) > float(explicit_loss(frames.detach(), p, xi_target=2.5))
 
 
 def test_explicit_target_pretraining_freezes_the_post_process_and_aims_at_its_fraction(make_spec, monkeypatch):

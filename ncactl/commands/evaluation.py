@@ -16,9 +16,9 @@ import pandas as pd
 import torch
 
 from ncactl.animation import write_gif
-from ncactl.envs import env_info
+from ncactl.env_facts import env_info
 from ncactl.evaluate import Condition, run_episodes
-from ncactl.nca import NCA
+from ncactl.nca import NCA, build_nca
 from ncactl.options import Weights
 from ncactl.reach import input_reach
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
@@ -44,11 +44,7 @@ def load_controller(folder: Path, weights: str = "final") -> tuple[RunSpec, NCA]
         state = payload["best_state" if weights == "best" and "best_state" in payload else "state"]
     except Exception as error:  # torch.load raises many kinds (UnpicklingError, EOFError, ...)
         raise StoreError(f"{folder / 'model.pt'} is corrupt: {type(error).__name__}: {str(error)[:200]}") from None
-    info = env_info(spec.env.id)
-    # the run's own init stream; load_state_dict overwrites every parameter it draws
-    nca = NCA(spec.nca, info.obs_dim, info.n_actions, torch_generator(int(data["manifest"]["seed"]), "init"))
-    nca.params.load_state_dict(state)
-    return spec, nca
+    return spec, build_nca(spec, int(data["manifest"]["seed"]), state)  # the run's init stream, then its weights
 
 
 def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condition: str, weights: str,
