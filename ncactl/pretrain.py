@@ -134,10 +134,10 @@ def explicit_loss(frames: Tensor, spec: PretrainSpec, xi_target: float | None = 
     (``measure_xi``) keeps the reference estimator, so the methods stay comparable.
     """
     r, c = criticality.correlation_profile(frames, remove_spatial_mean=spec.remove_spatial_mean)
-    kappa = criticality.fit_inverse_correlation_length(r, c, fit_max=spec.fit_max, floor=spec.xi_floor,
-                                                       anchored=spec.explicit_fit == "anchored")
     if xi_target is not None:
         return (c[1:] - torch.exp(-r[1:] / xi_target)).square().mean()
+    kappa = criticality.fit_inverse_correlation_length(r, c, fit_max=spec.fit_max, floor=spec.xi_floor,
+                                                       anchored=spec.explicit_fit == "anchored")
     if c[1].detach() <= spec.xi_floor:
         return kappa.detach() + 1.0 - c[1]
     return kappa

@@ -256,7 +256,6 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
     Returns:
         long frame: channel, row, col, value (for the report's Figs. 7 / 15).
     """
-
     nca = build_nca(spec, seed, state)
     seeds = episode_seeds(numpy_rng(seed, "lattice_episode"), 1, evaluation=True).reshape(1, 1)
     episode = run_episodes(nca.stacked(), nca, spec.env.id, seeds, min(500, spec.env.max_steps),
@@ -279,8 +278,8 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         else:
             train = train_ddqn if spec.control == "ddqn" else train_es
             result = train(spec, job.seed, state, recorder.logger("train"), progress, device=job.device)
-            for step, episode, env_seed, score, length in result.evals:
-                recorder.add_eval("validation", step, episode, env_seed, score, length)
+            for row in result.evals:  # records.EvalRow
+                recorder.add_eval("validation", *row)
             summary = run_summary(spec, result.curve_steps, result.curve_scores, info)
             model.update(state=result.state, best_state=result.best_state)
             if spec.nca.network == "nca":  # the mlp control has no lattice to show

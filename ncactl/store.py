@@ -528,7 +528,7 @@ class Store:
 
     def pretrain_metrics(self, cached: Path) -> pd.DataFrame:
         """The pre-training curves of a cache entry (the metrics schema)."""
-        return pq.read_table(Path(cached) / "metrics.parquet").to_pandas()
+        return read_table(Path(cached) / "metrics.parquet")
 
     def commit_pretrain(self, key: str, weights: bytes, metrics: pd.DataFrame, info: dict) -> Path:
         final = self.cache / key
