@@ -28,17 +28,18 @@ MAX_FRAMES = 300
 
 @torch.no_grad()
 def write_gif(spec: RunSpec, nca: NCA, path: Path, env_seed: int, max_steps: int,
-              condition: Condition = Condition()) -> Path:
+              condition: Condition = Condition(), title: str = "") -> Path:
     """Play one greedy episode (at most MAX_FRAMES frames) and write it as a GIF.
 
     The episode's lattice and fire masks come from its env seed's own stream, as in
-    ``evaluate.run_episodes``: the GIF shows the stored episode of that seed.
+    ``evaluate.run_episodes``: the GIF shows the stored episode of that seed. Every frame carries
+    ``title`` (the run), the step and the score so far; one colour bar serves both channels.
     """
     generator = EpisodeStreams([env_seed])
     env = gym.make(spec.env.id, max_episode_steps=max_steps, render_mode="rgb_array")
     obs, _ = env.reset(seed=env_seed)
     x = random_lattices(1, nca.spec, generator).unsqueeze(1)
-    pictures, lattices = [], []
+    pictures, lattices, scores, score = [], [], [], 0.0
     for t in range(min(max_steps, MAX_FRAMES)):
         scaled = torch.from_numpy(scale_observation(spec.env.id, obs)).view(1, 1, -1)
         if condition.deleted_input is not None:
@@ -47,18 +48,22 @@ def write_gif(spec: RunSpec, nca: NCA, path: Path, env_seed: int, max_steps: int
         x = apply_condition(x, condition, t, generator)
         pictures.append(env.render())
         lattices.append(x[0, 0, :-1].clone())
-        obs, _, terminated, truncated, _ = env.step(int(q[0, 0].argmax()))
+        obs, reward, terminated, truncated, _ = env.step(int(q[0, 0].argmax()))
+        score += float(reward)
+        scores.append(score)
         if terminated or truncated:
             break
     env.close()
     stack = torch.stack(lattices)  # [T, C-1, H, W]
     top = stack.var(dim=(0, 2, 3)).argsort(descending=True)[:2].tolist()
     limit = float(stack[:, top].abs().max()) or 1.0
-    figure, axes = plt.subplots(1, 3, figsize=(9, 3))
+    figure, axes = plt.subplots(1, 3, figsize=(9, 3.4), layout="constrained")
     image = axes[0].imshow(pictures[0])
     channels = [axes[i + 1].imshow(stack[0, c], cmap="RdBu", vmin=-limit, vmax=limit) for i, c in enumerate(top)]
     for i, c in enumerate(top):
         axes[i + 1].set_title(f"channel {c}")
+    figure.colorbar(channels[0], ax=list(axes[1:]), shrink=0.8, label="cell value (both channels)")
+    heading = figure.suptitle(title)
     for axis in axes:
         axis.set_xticks([])
         axis.set_yticks([])
@@ -67,7 +72,8 @@ def write_gif(spec: RunSpec, nca: NCA, path: Path, env_seed: int, max_steps: int
         image.set_data(pictures[frame])
         for artist, c in zip(channels, top, strict=True):
             artist.set_data(stack[frame, c])
-        axes[0].set_title(f"step {frame + 1}")
+        axes[0].set_title(f"step {frame + 1}, score {scores[frame]:g}")
+        heading.set_text(title)
         return [image, *channels]
 
     animation = FuncAnimation(figure, draw, frames=len(pictures), blit=False)

@@ -43,11 +43,25 @@ from ncactl.store import (  # noqa: E402
 )
 
 HELP = {"help_option_names": ["-h", "--help"]}
+
+
+def _no_type_on_flags() -> None:
+    """Typer labels every on/off flag ``<bool>`` in help; a flag takes no value, so it shows none."""
+    shown = typer.core.TyperOption.display_type_rich
+
+    def display_type_rich(self: typer.core.TyperOption, ctx: typer.Context) -> str | None:
+        return None if self.is_bool_flag and self.metavar is None else shown(self, ctx)
+
+    typer.core.TyperOption.display_type_rich = display_type_rich
+
+
+_no_type_on_flags()
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, context_settings=HELP,
+                  rich_markup_mode="markdown",
                   help="Train neural cellular automata as robot controllers and reproduce the thesis "
                        "'Critically Pre-Trained NCA as Robot Controllers'. Specs live in experiments.yaml; "
                        "results in results/ (Parquet is the source of truth, MLflow a mirror).")
-criticality_app = typer.Typer(no_args_is_help=True, context_settings=HELP, help="Criticality tools: the Ising validation (Figs. 1-2) and the input reach of a trained NCA.")
+criticality_app = typer.Typer(no_args_is_help=True, context_settings=HELP, rich_markup_mode="markdown", help="Criticality tools: the Ising validation (Figs. 1-2) and the input reach of a trained NCA.")
 app.add_typer(criticality_app, name="criticality")
 console = Console(stderr=True)
 
@@ -69,7 +83,7 @@ BackendOpt = Annotated[Backend, typer.Option("--backend", help="where jobs run: 
 RayOpt = Annotated[str | None, typer.Option("--ray-address", help="join this Ray cluster (default: local)")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="rerun jobs that are already done")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
-MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///<results>/mlflow.db)")]
+MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///RESULTS/mlflow.db)")]
 VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
 WeightsOpt = Annotated[Weights, typer.Option("--weights", help="final (end of training) or best (best validation point)")]
 EvalSeedOpt = Annotated[int, typer.Option("--eval-seed", "--seed", min=0,
@@ -79,15 +93,16 @@ SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs s
 DeviceOpt = Annotated[Device, typer.Option("--device", help="where training runs: cpu, or cuda where a GPU is present (not part of a run's identity)")]
 
 
-def mirror(store: Store, uri: str | None, quiet: bool = False) -> int:
+def mirror(store: Store, uri: str | None, quiet: bool = False, only_scale: bool = False) -> int:
     """Bring the MLflow mirror level with a progress bar; print its warning, if any; return the
-    number of runs written."""
+    number of runs written (every scale's runs, or with ``only_scale`` those of ``store.scale``)."""
     with Progress(TextColumn("MLflow mirror"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=quiet or not console.is_terminal, transient=True) as bar:
         task = bar.add_task("mirror", total=None)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            written = mirror_to_mlflow(store, uri, progress=lambda done, total: bar.update(task, completed=done, total=total))
+            written = mirror_to_mlflow(store, uri, progress=lambda done, total: bar.update(task, completed=done, total=total),
+                                       only_scale=only_scale)
     for warning in caught:
         if "MLflow mirror" in str(warning.message):
             console.print(f"[yellow]warning:[/] {warning.message}", soft_wrap=True, highlight=False)
@@ -289,7 +304,7 @@ def ablate(no_pre_process: Annotated[bool, typer.Option("--no-pre-process", help
 def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id found in the store")],
              episodes: Annotated[int, typer.Option("--episodes", min=1, help="episodes")] = 10,
              max_steps: Annotated[int, typer.Option("--max-steps", min=1, help="episode cap")] = 2000,
-             condition: Annotated[str, typer.Option("--condition", help="clean | noisy-update | damage | delete-input:<i>")] = "clean",
+             condition: Annotated[str, typer.Option("--condition", help="clean | noisy-update | damage | delete-input:I (input cell I)")] = "clean",
              weights: Annotated[EvalWeights, typer.Option("--weights", help="final (end of training), best (best validation point) or both")] = EvalWeights.both,
              gif: Annotated[Path | None, typer.Option("--gif", help="write an animation of one episode here (the best weights when both)")] = None,
              eval_seed: EvalSeedOpt = 0,
@@ -331,17 +346,17 @@ def evaluate(run: Annotated[str, typer.Argument(help="a run folder, or a run id 
 
 
 @app.command()
-def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default: <results>/report at scale full, <results>/scales/<scale>/report at any other)")] = None,
+def report(out: Annotated[Path | None, typer.Option("--out", help="report folder (default: RESULTS/report at scale full, RESULTS/scales/SCALE/report at any other)")] = None,
            scale: Annotated[str | None, typer.Option("--scale", help="the scale to report, whose seeds count as expected (default: full, or the one scale that has runs)")] = None,
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            allow_empty: Annotated[bool, typer.Option("--allow-empty", help="render a report with no runs instead of exiting 2")] = False,
-           sync_mlflow: Annotated[bool, typer.Option("--sync-mlflow/--no-sync-mlflow", help="bring the MLflow mirror level")] = True,
+           no_mlflow: Annotated[bool, typer.Option("--no-mlflow", "--no-sync-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`; --no-sync-mlflow: an old name for it)")] = False,
            mlflow_uri: MlflowOpt = None) -> None:
     """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store.
 
     Without --scale: scale full, or the only scale that has runs; when several others have runs,
     or none has, it exits 2 and names the scales that have runs. Examples: `ncactl report`,
-    `ncactl report --results results-smoke --scale smoke --no-sync-mlflow`.
+    `ncactl report --results results-smoke --scale smoke --no-mlflow`.
     """
     from ncactl.commands.report import build_report, pick_scale
 
@@ -364,16 +379,18 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
         fail(str(error))
     for problem in problems:
         console.print(f"[yellow]skipped unreadable file:[/] {problem}")
-    if sync_mlflow:
+    if not no_mlflow:
         mirror(Store(results), mlflow_uri)
     console.print(f"report written: {path}")
 
 
 @app.command()
-def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) -> None:
+def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None,
+         scale: Annotated[str | None, typer.Option("--scale", help="mirror only the runs of this scale (default: every scale)")] = None) -> None:
     """Bring the MLflow mirror level with the Parquet store (after MLflow was unavailable).
 
-    Runs missing from MLflow are added; a run that a stopped sync left partial (or that mirrors an
+    Every scale's runs are mirrored (scale full into MLflow experiments `ncactl/<experiment>`,
+    another scale into `ncactl/<experiment>@<scale>`) unless `--scale` names one. Runs missing from MLflow are added; a run that a stopped sync left partial (or that mirrors an
     earlier rerun of its job) is deleted and written again. Examples: `ncactl sync`,
     `ncactl sync --results results-smoke`, then `mlflow ui --backend-store-uri sqlite:///results/mlflow.db`.
     """
@@ -385,7 +402,10 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None) ->
             ensure_writable_folder(results, f"results directory {results} is not writable (the MLflow mirror lives there)")
         except StoreError as error:
             fail(str(error))
-    added = mirror(Store(results), mlflow_uri)
+    stored = [scaled.scale for scaled in Store(results).scales() if scaled.runs.is_dir()]
+    if scale is not None and scale not in stored:
+        fail(f"no runs at scale {scale} under {results}; scales with runs: {', '.join(stored) or 'none'}")
+    added = mirror(Store(results, scale or FULL_SCALE), mlflow_uri, only_scale=scale is not None)
     console.print(f"{added} runs mirrored to MLflow (artifacts and MLflow's log beside its database; "
                   f"`mlflow ui --backend-store-uri {mlflow_uri or f'sqlite:///{results}/mlflow.db'}`)",
                   soft_wrap=True, highlight=False)
@@ -430,7 +450,7 @@ def ising(size: Annotated[list[int], typer.Option("--size", help="lattice size L
           equilibration: Annotated[int, typer.Option("--equilibration", min=0, help="sweeps before recording")] = 1000,
           record: Annotated[int, typer.Option("--record", min=10, help="recorded sweeps (L = 32 needs ~3000: its autocorrelation time is ~34 sweeps)")] = 3000,
           replicas: Annotated[int, typer.Option("--replicas", min=1, help="replicas per temperature")] = 8,
-          seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
+          seed: Annotated[int, typer.Option("--seed", min=0, help="the scan's seed: draws every replica's spins and Metropolis chain (the scan is stored like a run)")] = 0,
           results: ResultsOpt = Path("results")) -> None:
     """Figs. 1-2: correlation length against temperature and C(r) at three temperatures (2D Ising).
 

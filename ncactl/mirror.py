@@ -156,15 +156,17 @@ def summary_metrics(summary: dict) -> tuple[dict[str, float], dict[str, str]]:
     return metrics, tags
 
 
-def mirror(store: Store, uri: str, progress: Progress | None = None) -> int:
-    """Add every stored run (every scale) that the MLflow store lacks, or holds only partly or
-    stale; return how many were written. One process at a time (the caller holds the lock)."""
+def mirror(store: Store, uri: str, progress: Progress | None = None, only_scale: bool = False) -> int:
+    """Add every stored run (every scale, or with ``only_scale`` those of ``store.scale``) that the
+    MLflow store lacks, or holds only partly or stale; return how many were written. One process at
+    a time (the caller holds the lock)."""
     from mlflow.tracking import MlflowClient
 
     fast_sqlite()
     client = MlflowClient(tracking_uri=uri)
     root = artifact_root(uri)
-    folders = [(scaled, folder) for scaled in store.scales() for folder in scaled.run_folders()]
+    scales = [store] if only_scale else store.scales()
+    folders = [(scaled, folder) for scaled in scales for folder in scaled.run_folders()]
     experiments: dict[str, tuple[str, dict[str, list]]] = {}
     written = 0
     for done, (scaled, folder) in enumerate(folders, 1):

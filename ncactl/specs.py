@@ -1,6 +1,6 @@
 """Experiment specs: pydantic models, experiments.yaml loading, variants and scales.
 
-Config is data, validated once at the edge (STYLE.md). ``experiments.yaml`` holds ``defaults``
+Config is data, validated once at the edge. ``experiments.yaml`` holds ``defaults``
 (a partial :class:`RunSpec`), named ``variants`` (partial overrides), ``experiments`` (which
 variants, plus their own overrides) and ``scales`` (overrides applied last). Resolution order:
 defaults <- experiment overrides <- variant overrides <- scale overrides (the scale's

@@ -647,9 +647,10 @@ def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
 
 # ---------------------------------------------------------------------- MLflow mirror
 
-def mirror_to_mlflow(store: Store, uri: str | None = None, progress=None) -> int:
+def mirror_to_mlflow(store: Store, uri: str | None = None, progress=None, only_scale: bool = False) -> int:
     """Bring the MLflow mirror level with the Parquet store (``ncactl.mirror``); return the number
     of runs written (added, or repaired). ``progress(done, total)`` is called per run folder.
+    Every scale's runs are mirrored, or with ``only_scale`` only those of ``store.scale``.
 
     One process does this (never the workers): SQLite stores race under concurrent migration.
     When the tracking store is unavailable or locked, warn and return; a later call catches up.
@@ -662,7 +663,7 @@ def mirror_to_mlflow(store: Store, uri: str | None = None, progress=None) -> int
         store.locks.mkdir(parents=True, exist_ok=True)
         mirror.quiet_third_party(store.mlflow_log())
         with filelock.FileLock(store.locks / "mlflow.lock", timeout=600):
-            return mirror.mirror(store, uri, progress)
+            return mirror.mirror(store, uri, progress, only_scale=only_scale)
     except Exception as error:  # the mirror must never cost a stored run
         warnings.warn(f"MLflow mirror not updated ({type(error).__name__}: {error}); "
                       f"the Parquet store is complete, rerun `ncactl sync` later", stacklevel=2)

@@ -25,7 +25,7 @@ def tiny_file(tmp_path: Path) -> Path:
 
 def report(tiny_file: Path, results: Path, *args: str):
     return CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
-                                    "--no-sync-mlflow", *args])
+                                    "--no-mlflow", *args])
 
 
 def test_a_store_with_only_smoke_runs_is_reported_at_smoke_without_asking(tiny_file: Path, tmp_path: Path) -> None:
@@ -114,3 +114,40 @@ def test_a_gif_is_written_without_sdl_noise_on_the_terminal(tiny_file: Path, tmp
 def test_every_command_help_shows_an_example(command: list[str]) -> None:
     result = CliRunner().invoke(app, [*command, "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
     assert result.exit_code == 0 and "Example" in result.output and "ncactl " in result.output, result.output
+
+
+@pytest.mark.parametrize("command", [["train"], ["report"], ["sync"], ["evaluate"]], ids=" ".join)
+def test_help_shows_no_type_on_flags_and_keeps_every_placeholder(command: list[str]) -> None:
+    result = CliRunner().invoke(app, [*command, "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
+    assert result.exit_code == 0, result.output
+    assert "<bool>" not in result.output
+    assert "sqlite:////" not in result.output  # a <placeholder> swallowed by the markdown renderer
+    assert "--help" in result.output
+
+
+def test_a_help_paragraph_is_reflowed_not_broken_where_the_docstring_wraps() -> None:
+    result = CliRunner().invoke(app, ["train", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
+    assert "jobs stored as failed run again unless" in " ".join(result.output.split()), result.output
+
+
+def test_report_mirror_switch_has_the_train_commands_name_and_keeps_its_old_one(tiny_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), Store(results, "smoke"))
+    for switch in ("--no-mlflow", "--no-sync-mlflow"):
+        result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results), switch])
+        assert result.exit_code == 0, result.output
+    assert not (results / "mlflow.db").exists()
+
+
+def test_sync_mirrors_only_the_scale_asked_for_and_rejects_one_without_runs(tiny_file: Path, tmp_path: Path) -> None:
+    import mlflow
+
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), Store(results, "smoke"))
+    bogus = CliRunner().invoke(app, ["sync", "--results", str(results), "--scale", "long"])
+    assert bogus.exit_code == 2 and "scales with runs: smoke" in bogus.output, bogus.output
+    done = CliRunner().invoke(app, ["sync", "--results", str(results), "--scale", "smoke"])
+    assert done.exit_code == 0 and done.output.startswith("2 runs mirrored"), done.output
+    mlflow.set_tracking_uri(f"sqlite:///{results / 'mlflow.db'}")
+    runs = mlflow.search_runs(search_all_experiments=True)
+    assert len(runs) == 2 and set(runs["tags.scale"]) == {"smoke"}

@@ -286,7 +286,7 @@ def test_run_protocol_is_callable_without_the_cli(tiny_file: Path, tmp_path: Pat
     (["train", "bogus"], ["table3", "table2"]),
     (["ablate", "--backend", "bogus"], ["local", "ray"]),
     (["train", "table3", "--device", "bogus"], ["cpu", "cuda"]),
-    (["report", "--scale", "bogus", "--no-sync-mlflow"], ["full", "smoke"]),
+    (["report", "--scale", "bogus", "--no-mlflow"], ["full", "smoke"]),
 ], ids=["evaluate-weights", "reach-weights", "evaluate-condition", "evaluate-delete-input", "train-backend",
         "train-scale", "train-variant", "train-experiment", "ablate-backend", "train-device", "report-scale"])
 def test_every_enumerated_option_rejects_an_unknown_value_with_exit_2_and_the_choices(
@@ -302,7 +302,7 @@ def test_every_enumerated_option_rejects_an_unknown_value_with_exit_2_and_the_ch
 
 
 @pytest.mark.parametrize("args", [
-    ["train", "table3"], ["pretrain", "table3"], ["ablate"], ["report", "--no-sync-mlflow"], ["report"], ["sync"],
+    ["train", "table3"], ["pretrain", "table3"], ["ablate"], ["report", "--no-mlflow"], ["report"], ["sync"],
     ["criticality", "ising", "--size", "8", "--temperatures", "2.0", "--equilibration", "0", "--record", "10"],
 ], ids=lambda args: "-".join(args[:2]))
 @pytest.mark.parametrize("results", ["/proc", "/proc/ncactl-results"])
@@ -407,7 +407,7 @@ def test_report_includes_the_committed_findings_and_renders_each_scale(tiny_file
              Store(results, "smoke"))
     (results / "scales" / "smoke" / "FINDINGS.md").write_text("## Findings\n\nImplicit beats standard `zz-marker`.\n")
     result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
-                                      "--scale", "smoke", "--no-sync-mlflow"])
+                                      "--scale", "smoke", "--no-mlflow"])
     assert result.exit_code == 0, result.output
     text = (results / "scales" / "smoke" / "report" / "REPORT.md").read_text()
     assert "zz-marker" in text and "1 stored runs" in text
@@ -419,7 +419,7 @@ def test_report_leaves_out_runs_whose_spec_changed_since_they_ran(tiny_file: Pat
     changed = deep_merge(TINY_FILE, {"variants": {"implicit": {"pretrain": {"method": "implicit", "steps": 5}}}})
     tiny_file.write_text(yaml.safe_dump(changed))
     result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
-                                      "--scale", "smoke", "--no-sync-mlflow"])
+                                      "--scale", "smoke", "--no-mlflow"])
     assert result.exit_code == 0, result.output
     text = (results / "scales" / "smoke" / "report" / "REPORT.md").read_text()
     assert "1 stored runs" in text
@@ -461,7 +461,7 @@ def test_the_mlp_control_and_a_sensitivity_experiment_run_and_report(tiny_file: 
     assert not (mlp_run / "lattice.parquet").exists()
     assert len(list((results / "cache" / "pretrain").iterdir())) == 1  # implicit's, shared by both its rows
     result = CliRunner().invoke(app, ["report", "--experiments", str(tiny_file), "--results", str(results),
-                                      "--scale", "smoke", "--no-sync-mlflow"])
+                                      "--scale", "smoke", "--no-mlflow"])
     assert result.exit_code == 0, result.output
     table = pd.read_csv(results / "scales" / "smoke" / "report" / "tables" / "table_sens.csv")
     rows = table.set_index("variant")

@@ -199,7 +199,7 @@ def test_corrupt_parquet_is_named_and_the_report_goes_on(slow_file: Path, tmp_pa
     broken = store.run_folders()[0] / "evals.parquet"
     broken.write_bytes(b"not parquet at all")
     result = CliRunner().invoke(app, ["report", "--experiments", str(slow_file), "--results", str(results),
-                                      "--scale", "smoke", "--no-sync-mlflow"])
+                                      "--scale", "smoke", "--no-mlflow"])
     assert result.exit_code == 0, result.output
     assert "evals.parquet" in result.output and "skipped unreadable file" in result.output
     assert (results / "scales" / "smoke" / "report" / "REPORT.md").is_file()

@@ -249,7 +249,11 @@ def test_write_report_files_and_missing_experiment(tmp_path):
     assert "- t3/standard/seed=0" in text
     assert "- `t1` / `new` / seed 1" in text  # the failed run
     assert "`t1` / `new`: 1 of 2 runs stored." not in text  # both seeds are stored
-    assert "| old | 2/2 | 50 | 0 | 20.0 | 14.1 |" in text
+    assert "| old | 2/2 | 50 | 0 | 20.0 (10.0-30.0) | 52 |" in text  # REPORT.md: the compact columns
+    assert "| old | 2/2 | 50 | 0 | 20.0 | 14.1 |" in (out / "tables" / "table_t1.md").read_text()  # the file: all
+    seeds = (out / "tables" / "seeds_t1.csv").read_text().splitlines()
+    assert seeds[0].startswith("variant,seed,status") and len(seeds) == 1 + len(_store()["summaries"].query("experiment == 't1'"))
+    assert text.index("## The thesis's claims, checked") < text.index("## Glossary") < text.index("## Table I")
     assert "![Ising xi(T)](figures/ising_xi.png)" in text
     assert "(figures/curves_t1.png)" in text and "(figures/lattice_t1.png)" in text
 

@@ -74,7 +74,10 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
                              "eval_seed": seed, "episodes": episodes, "code_version": CODE_VERSION})
         mine, added = store.add_run_rows(folder, "robustness", rows, EVALUATION_KEYS)
     if gif is not None:
-        write_gif(spec, nca, gif, int(seeds[0]), max_steps, parsed)
+        manifest = store.manifest(folder) or {}
+        label = f"{manifest.get('experiment', '?')} / {manifest.get('variant', '?')} / seed {manifest.get('seed', '?')}"
+        write_gif(spec, nca, gif, int(seeds[0]), max_steps, parsed,
+                  title=f"{label}, {weights} weights, {condition}, env seed {int(seeds[0])}")
     high = env_info(spec.env.id).success_high
     summary = pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
                              "min": mine["score"].min(), "max": mine["score"].max(),

@@ -164,10 +164,9 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
     notes = (f"Rendered by `ncactl report` from {len(frame)} stored runs under `{store.runs}`, "
              f"against the seeds of scale `{scale}`. "
              f"Our numbers beside the thesis's; thresholds and definitions as in docs/method.md section 7.")
-    findings = store.findings()  # hand-written reading of this scale's tables, committed
-    if findings is not None:
-        notes += "\n\n" + findings
+    findings = store.findings() or ""  # hand-written reading of this scale's tables, committed
     path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
                         experiments=_experiment_table(experiments, scale), lattices=_lattices(store, frame),
-                        extra_figures=extra, missing=stale, notes=notes, validation_stage="validation")
+                        extra_figures=extra, missing=stale, notes=notes, findings=findings,
+                        validation_stage="validation")
     return path, problems

@@ -17,13 +17,15 @@ from pathlib import Path
 import pandas as pd
 
 from ncactl.env_facts import ENV_INFO
+from ncactl.report.claims import VERDICT_RULE, claims_table
 from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves
 from ncactl.report.paper import paper_note
 from ncactl.report.tables import (
-    PAPER_NOTE,
-    TABLE_NOTE,
+    GLOSSARY,
+    compact_table,
     experiment_table,
     pretrain_table,
+    seeds_table,
     to_markdown,
     write_table,
 )
@@ -46,6 +48,7 @@ def write_report(
     extra_figures: Sequence[tuple[Path, str]] = (),
     missing: Sequence[str] = (),
     notes: str = "",
+    findings: str = "",
     validation_stage: str | None = None,
     n_boot: int = 2000,
     seed: int = 0,
@@ -65,6 +68,7 @@ def write_report(
             files outside ``out_dir`` are copied into figures/.
         missing: descriptions of runs the caller knows are missing, listed verbatim.
         notes: Markdown put under the title (e.g. scale, machine, code version).
+        findings: a hand-written reading of the tables (Markdown), put after the claims and the glossary.
         validation_stage: the evals stage holding validation points (None: all rows).
         n_boot, seed: bootstrap resamples and seed for tables and bands.
 
@@ -80,6 +84,10 @@ def write_report(
     lines = ["# ncactl reproduction report", ""]
     if notes:
         lines += [notes.strip(), ""]
+    lines += _claims_section(summaries, tables_dir, n_boot=n_boot, seed=seed)
+    lines += _glossary(n_boot=n_boot, seed=seed)
+    if findings:
+        lines += [findings.strip(), ""]
     lines += _overview(summaries, experiments, tables_dir)
     for name, info in experiments.items():
         lines += _experiment_section(
@@ -118,6 +126,29 @@ def _label(name: str, info: Mapping) -> str:
     if not table:
         return name
     return f"Table {table}" if _ROMAN.fullmatch(table) else table
+
+
+def _claims_section(summaries: pd.DataFrame, tables_dir: Path, *, n_boot: int, seed: int) -> list[str]:
+    table = claims_table(summaries, n_boot=n_boot, seed=seed)
+    write_table(table, tables_dir, "claims", caption="The thesis's claims against the stored runs")
+    return ["## The thesis's claims, checked", "",
+            "One row per claim; ours from the current runs of the experiment named under source (the "
+            "averages: each run's mean validation score over its training curve, averaged over runs).", "",
+            to_markdown(table), VERDICT_RULE.format(n_boot=n_boot, seed=seed), ""]
+
+
+def _glossary(*, n_boot: int, seed: int) -> list[str]:
+    """What every column of the tables below means, said once."""
+    return ["## Glossary", "", *(f"- {entry.format(n_boot=n_boot, seed=seed)}" for entry in GLOSSARY),
+            "- **pre-training tables**: final loss (mean of the last 50 steps), final xi (the correlation length "
+            "by the fixed measurement protocol; 0: no correlation above the fit's floor, 1000: the fit's cap, a "
+            "flat C(r)), pretrain success % (the success test: xi inside the lattice, C(r) not flat, the lattice "
+            "alive, the output cells seeing the observation), each criterion's ok %, and where gated the mean "
+            "attempts per run and the share of attempts that failed (docs/method.md section 3).",
+            "- **reach**: R^2 of a linear fit of the output cells' information channels on the observation "
+            "(`ncactl criticality reach`); near 0 the outputs are blind to the input.",
+            "- **files**: `tables/table_<experiment>.csv` holds every column (std, IQM, the thesis's propensity "
+            "and success), `tables/seeds_<experiment>.csv` one row per run.", ""]
 
 
 def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], tables_dir: Path) -> list[str]:
@@ -184,16 +215,10 @@ def _experiment_section(
     if "control" in runs and (runs["control"] == "none").all():
         table = pretrain_table(summaries, name, variants)
         slug = _slug(name)
-        caption = (f"{title}. Final pre-training task loss (mean of the last 50 steps; 1/xi for explicit), "
-                   "final correlation length xi (fixed measurement protocol; 0: no correlation above the fit's floor, "
-                   "1000: the fit's cap, a flat C(r)), the share of runs whose pre-training passed the success test "
-                   "(xi in (xi_success, L/2], C(r) not flat, the lattice alive, the outputs seeing the "
-                   "observation; docs/method.md section 3) and of each criterion, and where gated the mean "
-                   "attempts per run and the share of attempts that failed.")
+        caption = f"{title} (columns: see the glossary)."
         write_table(table, tables_dir, f"table_{slug}", caption=caption)
-        return lines + [f"**{label}.** {caption}", "", to_markdown(table),
-                        f"Files: [md](tables/table_{slug}.md), [csv](tables/table_{slug}.csv), "
-                        f"[tex](tables/table_{slug}.tex).", ""]
+        write_table(seeds_table(summaries, name), tables_dir, f"seeds_{slug}", caption=f"{title}: every run")
+        return lines + [f"**{label}.** {caption}", "", to_markdown(table), _files(slug), ""]
     table = experiment_table(
         summaries,
         name,
@@ -211,18 +236,10 @@ def _experiment_section(
     slug = _slug(name)
     n_done = int((runs["status"] == "done").sum())
     n_failed = int((runs["status"] == "failed").sum())
-    caption = f"{title}. {n_done} runs done, {n_failed} failed. " + TABLE_NOTE.format(
-        n_boot=n_boot, seed=seed
-    ) + ("" if settings else PAPER_NOTE)
+    caption = f"{title}. {n_done} runs done, {n_failed} failed (columns: see the glossary)."
     write_table(table, tables_dir, f"table_{slug}", caption=caption)
-    lines += [
-        f"**{label}.** {caption}",
-        "",
-        to_markdown(table),
-        f"Files: [md](tables/table_{slug}.md), [csv](tables/table_{slug}.csv), "
-        f"[tex](tables/table_{slug}.tex).",
-        "",
-    ]
+    write_table(seeds_table(summaries, name), tables_dir, f"seeds_{slug}", caption=f"{title}: every run")
+    lines += [f"**{label}.** {caption}", "", to_markdown(compact_table(table)), _files(slug), ""]
     lines += _paper_notes(runs, variants)
 
     env = _single(runs, "env")
@@ -267,6 +284,11 @@ def _experiment_section(
         "",
     ]
     return lines
+
+
+def _files(slug: str) -> str:
+    return (f"Files: [md](tables/table_{slug}.md), [csv](tables/table_{slug}.csv), [tex](tables/table_{slug}.tex); "
+            f"every run: [csv](tables/seeds_{slug}.csv).")
 
 
 def _done_only(evals: pd.DataFrame | None, runs: pd.DataFrame) -> pd.DataFrame | None:

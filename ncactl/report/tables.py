@@ -19,8 +19,9 @@ from ncactl.report.stats import bootstrap_ci, iqm, percent
 
 __all__ = [
     "TABLE_COLUMNS",
-    "PAPER_NOTE",
-    "TABLE_NOTE",
+    "compact_table",
+    "seeds_table",
+    "GLOSSARY",
     "experiment_table",
     "format_cell",
     "to_latex",
@@ -67,19 +68,23 @@ _FORMATS = {
     "paper propensity %": "{:.0f}",
     "paper success %": "{:.0f}",
     "paper average": "{:.0f}",
+    "thesis average": "{:.0f}",
     "paper std": "{:.0f}",
 }
 
 _CARTPOLE, _LUNAR = ENV_INFO[CARTPOLE], ENV_INFO[LUNARLANDER]
-TABLE_NOTE = (
-    "runs: done / expected. Metrics over done runs only. propensity %: runs whose validation "
-    f"score ever exceeded {_CARTPOLE.success_low:g} (LunarLander {_LUNAR.success_low:g}); success %: runs that "
-    f"exceeded {_CARTPOLE.success_high:g} (LunarLander: held above {_LUNAR.success_high:g}). average: each run's "
-    "mean validation score over its whole training curve, averaged over runs; std: sample standard deviation "
-    "(ddof=1) of those per-run means; IQM: interquartile mean of the per-run means; CI low/high: 95% "
-    "percentile bootstrap interval of the average, resampling runs ({n_boot} resamples, seed {seed})."
+GLOSSARY = (
+    "**runs**: done / expected. Every metric is over done runs only; failed runs are listed at the end.",
+    f"**propensity %**: runs whose validation score ever exceeded {_CARTPOLE.success_low:g} (LunarLander "
+    f"{_LUNAR.success_low:g}); **success %**: runs that exceeded {_CARTPOLE.success_high:g} (LunarLander: held "
+    f"above {_LUNAR.success_high:g}).",
+    "**average**: each run's mean validation score over its whole training curve (its curve mean), averaged over "
+    "runs; **std**: the sample standard deviation (ddof=1) of the curve means; **IQM**: their interquartile mean; "
+    "**95% CI** (CI low / high): the percentile bootstrap interval of the average, runs resampled "
+    "({n_boot} resamples, seed {seed}).",
+    "**thesis average** (and the paper columns of the files): the thesis's table, '-' where it gives no number.",
 )
-PAPER_NOTE = " paper columns: the thesis's table ('-' where it gives no number)."
+"""What the experiment tables' columns mean, one entry each (REPORT.md's glossary)."""
 
 _SPEC_KEYS = ("arch", "pretrain", "control", "env")
 
@@ -147,6 +152,35 @@ def experiment_table(
     numeric = [c for c in TABLE_COLUMNS if c not in ("variant", "runs")]
     table[numeric] = table[numeric].astype(float)
     return table
+
+
+def compact_table(table: pd.DataFrame) -> pd.DataFrame:
+    """The columns REPORT.md shows of an ``experiment_table``: the average with its interval in one
+    cell, the thesis's average beside it, the paper's other columns and std / IQM left to the files.
+
+    Columns: variant, [baseline, setting, value,] runs, propensity %, success %,
+    average (95% CI), [thesis average].
+    """
+    keep = [c for c in ("variant", "baseline", "setting", "value", "runs", "propensity %", "success %") if c in table]
+    out = table[keep].copy()
+    out["average (95% CI)"] = [
+        "-" if math.isnan(avg) else f"{avg:.1f} ({low:.1f}-{high:.1f})"
+        for avg, low, high in zip(table["average"], table["CI low"], table["CI high"], strict=True)]
+    if "paper average" in table:
+        out["thesis average"] = table["paper average"]
+    return out
+
+
+SEED_COLUMNS = ("variant", "seed", "status", "mean_score", "max_score", "propensity", "success",
+                "first_above_low", "first_above_high", "pretrain_xi", "pretrain_succeeded", "pretrain_attempt", "pretrain_attempts",
+                "wall_s", "reused", "reason")
+"""Per-run columns of ``seeds_table`` (those the summaries hold)."""
+
+
+def seeds_table(summaries: pd.DataFrame, experiment: str) -> pd.DataFrame:
+    """One row per stored run of ``experiment``: the per-seed values behind its table."""
+    runs = _experiment_runs(summaries, experiment)
+    return runs[[c for c in SEED_COLUMNS if c in runs]].reset_index(drop=True)
 
 
 def _experiment_runs(summaries: pd.DataFrame | None, experiment: str) -> pd.DataFrame:

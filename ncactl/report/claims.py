@@ -1,0 +1,174 @@
+"""The thesis's claims, one row each, checked against the stored runs (the report's first table).
+
+Every claim compares two variants of one experiment by their runs' curve means (the "average" of
+the tables), or counts runs against a threshold. The verdict follows a fixed rule, so the same
+runs give the same verdict:
+
+- ``greater`` (A beats B): the 95% percentile bootstrap interval of mean(A) - mean(B), runs of each
+  variant resampled independently, lies above 0: replicates; below 0: does not; else inconclusive.
+- ``similar`` (A is a viable alternative to B): the interval holds 0 and both variants succeed in at
+  least half their runs: replicates; it lies below 0: does not; else inconclusive.
+- ``reliability`` (pre-training A fails where B always succeeds): B passed its success test in every
+  run and A in fewer: replicates; A passed at least as often as B: does not; else inconclusive.
+- ``never`` (no run of A reaches the environment's success score): no run did: replicates; else
+  does not.
+
+A claim needs at least two done runs per compared variant (one for ``never``); otherwise "not run".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+import scipy.stats
+
+from ncactl.env_facts import ENV_INFO
+
+__all__ = ["CLAIMS", "Claim", "claims_table", "VERDICT_RULE"]
+
+Kind = Literal["greater", "similar", "reliability", "never"]
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One statement of the thesis and where ncactl checks it."""
+
+    text: str
+    source: str  # the thesis's table or figure
+    experiment: str
+    kind: Kind
+    a: str  # the variant the claim is about
+    b: str = ""  # the variant it is compared with (greater, similar, reliability)
+    thesis: str = ""  # the thesis's numbers, as it gives them
+
+
+CLAIMS: tuple[Claim, ...] = (
+    Claim("The new architecture trains better than the old one", "Table I", "table1", "greater",
+          "new", "old", "750 vs 52"),
+    Claim("Removing the pre-process hurts", "Table II", "table2", "greater",
+          "new", "new-no-pre-process", "750 vs 194"),
+    Claim("Removing the post-process hurts", "Table II", "table2", "greater",
+          "new", "new-no-post-process", "750 vs 50"),
+    Claim("The post-process matters more than the pre-process", "Table II", "table2", "greater",
+          "new-no-pre-process", "new-no-post-process", "194 vs 50"),
+    Claim("Implicit criticality pre-training beats standard pre-training", "Table III", "table3", "greater",
+          "implicit", "standard", "1198 vs 750"),
+    Claim("Explicit criticality pre-training beats implicit", "Table IV", "table4", "greater",
+          "explicit", "implicit", "1364 vs 1198"),
+    Claim("Explicit pre-training is prone to failure; implicit always succeeds", "Sections V-VI", "pretraining",
+          "reliability", "explicit", "implicit", "no rate given"),
+    Claim("The evolution strategy is a viable alternative to DDQN", "Table V", "table5", "similar",
+          "es", "ddqn", "1308 vs 1364"),
+    Claim("On LunarLander, DDQN never reaches a score of 200", "Fig. 19", "lunarlander", "never",
+          "ddqn", thesis="no run"),
+    Claim("On LunarLander, the evolution strategy improves but never reaches 200", "Fig. 20", "lunarlander",
+          "never", "es", thesis="no run"),
+)
+
+VERDICT_RULE = (
+    "Verdict: for 'A beats B', the 95% percentile bootstrap interval of the difference of the two "
+    "averages (runs resampled per variant, {n_boot} resamples, seed {seed}) above 0 replicates, below 0 "
+    "does not, across 0 is inconclusive; 'viable alternative' replicates when the interval holds 0 and "
+    "both succeed in at least half their runs; 'prone to failure' compares pre-training success rates; "
+    "'never reaches' counts runs whose best validation reached the success score. Fewer than two done "
+    "runs of a compared variant: not run."
+)
+
+
+def claims_table(summaries: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0,
+                 claims: tuple[Claim, ...] = CLAIMS) -> pd.DataFrame:
+    """One row per claim: claim, thesis, ours, verdict, source (the table behind it).
+
+    Args:
+        summaries: one row per current run (experiment, variant, status, mean_score, max_score,
+            success, env, pretrain_succeeded where stored).
+    """
+    rows = []
+    for claim in claims:
+        runs = summaries[(summaries["experiment"] == claim.experiment) & (summaries["status"] == "done")] \
+            if len(summaries) else summaries
+        ours, verdict = _CHECKS[claim.kind](claim, runs, n_boot, seed)
+        rows.append({"claim": claim.text, "thesis": claim.thesis, "ours (95% CI)": ours, "verdict": verdict,
+                     "source": f"{claim.source} (`{claim.experiment}`)"})
+    return pd.DataFrame(rows, columns=["claim", "thesis", "ours (95% CI)", "verdict", "source"])
+
+
+def _scores(runs: pd.DataFrame, variant: str, column: str = "mean_score") -> np.ndarray:
+    if not len(runs) or column not in runs:
+        return np.array([])
+    values = pd.to_numeric(runs.loc[runs["variant"] == variant, column], errors="coerce").to_numpy(float)
+    return values[np.isfinite(values)]
+
+
+def difference_ci(a: np.ndarray, b: np.ndarray, n_boot: int, seed: int) -> tuple[float, float, float]:
+    """mean(a) - mean(b) and its percentile bootstrap interval, each sample resampled on its own."""
+
+    def difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+        return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+    interval = scipy.stats.bootstrap((a, b), difference, n_resamples=n_boot, confidence_level=0.95,
+                                     method="percentile", vectorized=True, paired=False,
+                                     rng=np.random.default_rng(seed)).confidence_interval
+    return float(difference(a, b)), float(interval.low), float(interval.high)
+
+
+def _compared(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int):
+    a, b = _scores(runs, claim.a), _scores(runs, claim.b)
+    if a.size < 2 or b.size < 2:
+        return None, f"{_n(a)} and {_n(b)} done runs", "not run"
+    diff, low, high = difference_ci(a, b, n_boot, seed)
+    text = (f"{a.mean():.0f} vs {b.mean():.0f} ({a.size} and {b.size} runs): "
+            f"difference {diff:+.0f} ({low:+.0f} to {high:+.0f})")
+    return (low, high), text, None
+
+
+def _n(values: np.ndarray) -> int:
+    return int(values.size)
+
+
+def _greater(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, str]:
+    interval, text, verdict = _compared(claim, runs, n_boot, seed)
+    if interval is None:
+        return text, verdict
+    low, high = interval
+    return text, "replicates" if low > 0 else "does not" if high < 0 else "inconclusive"
+
+
+def _similar(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, str]:
+    interval, text, verdict = _compared(claim, runs, n_boot, seed)
+    if interval is None:
+        return text, verdict
+    low, high = interval
+    rates = [_scores(runs, v, "success").mean() for v in (claim.a, claim.b)]
+    text += f"; success {rates[0]:.0%} vs {rates[1]:.0%}"
+    if high < 0:
+        return text, "does not"
+    return text, "replicates" if low <= 0 <= high and min(rates) >= 0.5 else "inconclusive"
+
+
+def _reliability(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, str]:
+    a, b = _scores(runs, claim.a, "pretrain_succeeded"), _scores(runs, claim.b, "pretrain_succeeded")
+    if a.size < 2 or b.size < 2:
+        return f"{_n(a)} and {_n(b)} pre-trainings judged", "not run"
+    text = f"success test passed: {a.mean():.0%} vs {b.mean():.0%} ({a.size} and {b.size} runs)"
+    if a.mean() >= b.mean():
+        return text, "does not"
+    return text, "replicates" if b.mean() == 1.0 else "inconclusive"
+
+
+def _never(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, str]:
+    best = _scores(runs, claim.a, "max_score")
+    if best.size == 0:
+        return "0 done runs", "not run"
+    env = runs["env"].iloc[0] if "env" in runs and len(runs) else ""
+    threshold = ENV_INFO[env].success_high if env in ENV_INFO else math.inf
+    reached = int((best >= threshold).sum())
+    text = f"{reached} of {best.size} runs reached {threshold:g} (best {best.max():.0f})"
+    return text, "replicates" if reached == 0 else "does not"
+
+
+_CHECKS = {"greater": _greater, "similar": _similar, "reliability": _reliability, "never": _never}

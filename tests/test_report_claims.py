@@ -1,0 +1,85 @@
+"""The claims table (issue 24): each verdict rule on hand-built runs, where it can go each way."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ncactl.report.claims import Claim, claims_table, difference_ci
+
+
+def runs(experiment: str, scores: dict[str, list[float]], **columns: dict[str, list]) -> pd.DataFrame:
+    rows = []
+    for variant, values in scores.items():
+        for seed, value in enumerate(values):
+            row = {"experiment": experiment, "variant": variant, "seed": seed, "status": "done",
+                   "mean_score": value, "max_score": value, "success": value >= 500, "env": "CartPole-v1"}
+            for name, per_variant in columns.items():
+                row[name] = per_variant[variant][seed]
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+BEATS = (Claim("a beats b", "Table X", "tx", "greater", "a", "b", "2 vs 1"),)
+
+
+@pytest.mark.parametrize("a, b, verdict", [
+    ([900, 950, 1000, 1050], [100, 120, 140, 160], "replicates"),
+    ([100, 120, 140, 160], [900, 950, 1000, 1050], "does not"),
+    ([100, 900, 200, 800], [500, 400, 600, 450], "inconclusive"),
+    ([900], [100, 120], "not run"),
+])
+def test_a_beats_b_follows_the_interval_of_the_difference(a, b, verdict) -> None:
+    table = claims_table(runs("tx", {"a": a, "b": b}), claims=BEATS)
+    assert table["verdict"].tolist() == [verdict]
+    assert table["source"].iloc[0] == "Table X (`tx`)"
+
+
+def test_failed_runs_and_other_experiments_do_not_count() -> None:
+    frame = runs("tx", {"a": [900, 950, 1000], "b": [100, 120, 140]})
+    frame.loc[frame["variant"] == "a", "status"] = "failed"
+    other = runs("ty", {"a": [900, 950], "b": [100, 120]})
+    assert claims_table(pd.concat([frame, other]), claims=BEATS)["verdict"].tolist() == ["not run"]
+
+
+def test_the_difference_interval_holds_the_difference_and_is_seeded() -> None:
+    a, b = np.array([900.0, 950, 1000, 1050]), np.array([100.0, 120, 140, 160])
+    diff, low, high = difference_ci(a, b, 2000, 0)
+    assert diff == pytest.approx(845) and low < diff < high
+    assert difference_ci(a, b, 2000, 0) == (diff, low, high)
+
+
+SIMILAR = (Claim("es as good as ddqn", "Table V", "t5", "similar", "es", "ddqn"),)
+
+
+@pytest.mark.parametrize("es, ddqn, verdict", [
+    ([1000, 1200, 900, 1100], [1050, 1150, 950, 1000], "replicates"),
+    ([100, 120, 140, 160], [1050, 1150, 950, 1000], "does not"),
+    ([100, 120, 140, 160], [110, 130, 120, 150], "inconclusive"),  # equal, but neither learns
+])
+def test_a_viable_alternative_needs_an_equal_average_and_success(es, ddqn, verdict) -> None:
+    assert claims_table(runs("t5", {"es": es, "ddqn": ddqn}), claims=SIMILAR)["verdict"].tolist() == [verdict]
+
+
+RELIABLE = (Claim("explicit fails, implicit never", "Sec. V", "pt", "reliability", "explicit", "implicit"),)
+
+
+@pytest.mark.parametrize("explicit, implicit, verdict", [
+    ([True, False, False], [True, True, True], "replicates"),
+    ([True, True, True], [True, False, True], "does not"),
+    ([True, False, False], [True, False, True], "inconclusive"),
+])
+def test_prone_to_failure_compares_success_test_rates(explicit, implicit, verdict) -> None:
+    frame = runs("pt", {"explicit": [0, 0, 0], "implicit": [0, 0, 0]},
+                 pretrain_succeeded={"explicit": explicit, "implicit": implicit})
+    assert claims_table(frame, claims=RELIABLE)["verdict"].tolist() == [verdict]
+
+
+def test_never_reaches_counts_runs_at_the_environments_success_score() -> None:
+    never = (Claim("never 200", "Fig. 19", "ll", "never", "ddqn"),)
+    below = runs("ll", {"ddqn": [150, 199]}).assign(env="LunarLander-v3")
+    assert claims_table(below, claims=never)["verdict"].tolist() == ["replicates"]
+    above = runs("ll", {"ddqn": [150, 218]}).assign(env="LunarLander-v3")
+    table = claims_table(above, claims=never)
+    assert table["verdict"].tolist() == ["does not"] and "1 of 2 runs reached 200" in table["ours (95% CI)"].iloc[0]
