@@ -123,10 +123,17 @@ class PerMember:
         if self.members > 2 and rows.shape[0] * rows.shape[2] * self.outputs < BMM_NAIVE_BELOW:
             return torch.stack([PerMember(w.t().unsqueeze(0), b.unsqueeze(0))(rows[:, k:k + 1], relu)[:, 0]
                                 for k, (w, b) in enumerate(zip(self.weight, self.bias[:, 0], strict=True))], dim=1)
-        if self.members <= 2:
-            outs = [add_relu_(torch.mm(rows[:, k], w), b) if relu else torch.addmm(b, rows[:, k], w)
-                    for k, (w, b) in enumerate(zip(self.weight, self.bias, strict=True))]
-            return outs[0].unsqueeze(1) if self.members == 1 else torch.stack(outs, dim=1)
+        if self.members == 1:
+            w, b = self.weight[0], self.bias[0]
+            return (add_relu_(torch.mm(rows[:, 0], w), b) if relu else torch.addmm(b, rows[:, 0], w)).unsqueeze(1)
+        if self.members == 2:  # each member's matmul writes its strided slice of one [M, 2, O] (no stack copy)
+            out = rows.new_empty(rows.shape[0], 2, self.outputs)
+            for k, (w, b) in enumerate(zip(self.weight, self.bias, strict=True)):
+                if relu:
+                    add_relu_(torch.mm(rows[:, k], w, out=out[:, k]), b)
+                else:
+                    torch.addmm(b, rows[:, k], w, out=out[:, k])
+            return out
         out = torch.bmm(rows.transpose(0, 1), self.weight)  # [P, M, O]
         out = add_relu_(out, self.bias) if relu else out.add_(self.bias)
         return out.transpose(0, 1)
