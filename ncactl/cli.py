@@ -189,13 +189,17 @@ def protocol_command(*, without: tuple[str, ...] = ()) -> Callable:
 
 
 class ProtocolDisplay:
-    """The progress bars and lines of a protocol command (nothing shown with ``--quiet`` or off a
-    terminal); its methods are :func:`ncactl.protocol.run_protocol`'s callbacks."""
+    """The progress bars and lines of a protocol command; its methods are
+    :func:`ncactl.protocol.run_protocol`'s callbacks. Nothing is shown with ``--quiet``; off a
+    terminal (a log file, ``nohup``) the current job's progress is a plain line every tenth of a stage."""
 
     def __init__(self, options: ProtocolOptions):
         self.options = options
         self.bar: Progress | None = None
         self.counts = {"done": 0, "reused": 0, "failed": 0, "skipped": 0, "busy": 0}
+        self.lines = (not options.quiet and not console.is_terminal and options.workers == 1
+                      and options.backend == Backend.local)
+        self.stage = (0, -1)  # (total, last tenth printed) of the current job's stage
 
     def start(self, jobs: list) -> None:
         self.total = len(jobs)
@@ -217,6 +221,11 @@ class ProtocolDisplay:
 
     def progress(self, done: int, total: int) -> None:
         self.bar.update(self.current, completed=done, total=total)
+        if self.lines:
+            tenth = 10 * done // max(total, 1)
+            if total != self.stage[0] or tenth > self.stage[1]:
+                self.stage = (total, tenth)
+                console.print(f"  current job: step {done} of {total} ({10 * tenth}%)", highlight=False)
 
     def stop(self) -> None:
         if self.bar is not None:

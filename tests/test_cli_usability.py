@@ -151,3 +151,15 @@ def test_sync_mirrors_only_the_scale_asked_for_and_rejects_one_without_runs(tiny
     mlflow.set_tracking_uri(f"sqlite:///{results / 'mlflow.db'}")
     runs = mlflow.search_runs(search_all_experiments=True)
     assert len(runs) == 2 and set(runs["tags.scale"]) == {"smoke"}
+
+
+def test_off_a_terminal_a_long_job_prints_plain_progress_lines_and_quiet_prints_none(tiny_file: Path, tmp_path: Path) -> None:
+    args = ["train", "table3", "--experiments", str(tiny_file), "--scale", "smoke", "--seed", "0",
+            "--variant", "implicit", "--no-mlflow"]
+    result = CliRunner().invoke(app, [*args, "--results", str(tmp_path / "a")])
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.output.splitlines() if "current job:" in line]
+    assert len(lines) >= 2 and any("(100%)" in line for line in lines), result.output
+    assert len(lines) <= 2 * 11 + 2  # a tenth of each stage at most (pre-training, training)
+    quiet = CliRunner().invoke(app, [*args, "--results", str(tmp_path / "b"), "--quiet"])
+    assert quiet.exit_code == 0 and "current job:" not in quiet.output, quiet.output
