@@ -68,6 +68,11 @@ variants:
   standard: {pretrain: {method: standard}}
   implicit: &implicit {pretrain: {method: implicit}}
   explicit: {pretrain: {method: explicit}}
+  # ours: explicit-target (C(r) matched to exp(-r / xi*), xi* = 0.35 L) with the implicit task at weight 1, started
+  # from the seed's implicit pre-training (3000 steps, shared with the implicit variant) for 1000 more steps. Seed 0
+  # (scratch): passes all four criteria (xi 1.98, decay 0.54, variance 0.20, reach 0.80); from a fresh NCA the same
+  # loss reached xi 3.8 / 2.0 but left the outputs blind (reach 0.0075 / 0.0062 at task weight 1 / 5). docs/method.md
+  explicit-target: {pretrain: &explicit_target {method: explicit-target, start: implicit, steps: 1000, explicit_task_weight: 1.0}}
   # control training (Table V, LunarLander)
   ddqn: {control: ddqn}
   es:
@@ -77,6 +82,8 @@ variants:
     # with 2 / 4 / 8 episodes, population mean 39 / 59 / 78; the best individual of the 2-episode run flipped the
     # sign of its response to the pole angle from one fresh lattice to the next, and 2 episodes could not see it.
     es: &es_fitness {episodes: 4}
+  ddqn-explicit-target: {control: ddqn, pretrain: *explicit_target}   # ours: Table V's DDQN from a start that passes
+  es-explicit-target: {control: es, es: *es_fitness, pretrain: *explicit_target}   # ours: Table V's ES from it
 
   # the sensitivity experiment (ours): each variant changes one open setting of the loop from the defaults,
   # on the mlp control or on the new architecture after implicit pre-training
@@ -104,7 +111,7 @@ experiments:
   pretraining:
     table: "Figs. 13-14, 16"
     title: pre-training loss and correlation length of the three methods (new architecture)
-    variants: [standard, implicit, explicit]
+    variants: [standard, implicit, explicit, explicit-target]
     overrides: {stage: pretrain}
   table1:
     table: "I"
@@ -129,7 +136,7 @@ experiments:
   table5:
     table: "V"
     title: DDQN vs the (mu+lambda) evolution strategy (explicit pre-training, CartPole)
-    variants: [ddqn, es]
+    variants: [ddqn, es, ddqn-explicit-target, es-explicit-target]
     overrides: {pretrain: {method: explicit}}
   es-start:
     table: "ours"
@@ -173,7 +180,7 @@ scales:
     env: {max_steps: 100}
     nca: {steps: 6, perception_width: 16, hidden_width: 16, channels: 8, pre_process_width: 8}
     # 10 pre-training steps cannot pass the success test: a smoke run is ungated, so it shows every stage
-    pretrain: {steps: 10, batch: 8, pool_size: 32, fresh_per_batch: 2, corr_steps: 8, corr_warmup: 4, input_period: 4, xi_every: 5,
+    pretrain: {steps: 10, start_steps: 10, batch: 8, pool_size: 32, fresh_per_batch: 2, corr_steps: 8, corr_warmup: 4, input_period: 4, xi_every: 5,
                gate_methods: []}
     ddqn: {steps: 20, batch: 8, lattice_pool: 32, early_memory: 40, memory: 200, eps_steps: 10, validate_every: 10, validate_episodes: 2}
     es: {generations: 3, mu: 4, episodes: 1}

@@ -15,6 +15,9 @@ All three share the lattice pool and the bound penalty and run N NCA steps per t
 - ``explicit-target`` (ours): as ``explicit``, with the loss ``mean_r (C(r) - exp(-r / xi*))^2``,
   ``xi* = xi_target_fraction x min(H, W)``, in place of ``1/xi``.
 
+An explicit method starts from a fresh NCA, or (``pretrain.start: implicit``, ours) from the
+seed's implicit pre-training, which the protocol runs (or finds cached) first.
+
 Every method logs its loss per step and the correlation length xi of the current NCA every
 ``xi_every`` steps, measured by one fixed protocol (:func:`measure_xi`) so the methods compare.
 Whether a pre-training succeeded is judged on its weights afterwards (:mod:`ncactl.pretrain_success`).
@@ -159,13 +162,16 @@ def mean_target_loss(params: Params, nca: NCA, x: Tensor, spec: PretrainSpec, po
 
 
 def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
-             progress: records.Progress = records.no_progress, device: str = "cpu") -> PretrainResult:
-    """Pre-train a fresh NCA with ``spec.pretrain.method``; return its weights (on the CPU) and xi.
+             progress: records.Progress = records.no_progress, device: str = "cpu",
+             start: dict[str, Tensor] | None = None) -> PretrainResult:
+    """Pre-train an NCA with ``spec.pretrain.method``; return its weights (on the CPU) and xi.
 
-    The NCA and its lattices live on ``device``; every random draw is made on the CPU.
+    The NCA starts fresh (the seed's ``init`` stream), or from ``start``'s weights (one network's
+    tensors: ``pretrain.start: implicit``, the implicit stage). It and its lattices live on
+    ``device``; every random draw is made on the CPU.
     """
     p, nspec = spec.pretrain, spec.nca
-    nca = build_nca(spec, seed).to(device)
+    nca = build_nca(spec, seed, start).to(device)
     pool = LatticePool(p.pool_size, nspec, torch_generator(seed, "lattice"), device)
     inputs, fire = torch_generator(seed, "inputs"), torch_generator(seed, "fire")
     trained = [param for name, param in nca.params.items()

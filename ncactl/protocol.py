@@ -14,6 +14,7 @@ are abandoned without a trace, and :class:`~ncactl.interrupts.Interrupted` says 
 
 from __future__ import annotations
 
+
 import io
 import multiprocessing
 import time
@@ -158,12 +159,16 @@ def ensure_pretrained(job: Job, store: Store, progress: records.Progress, attemp
     once per content hash. Its info holds the success measures (:mod:`ncactl.pretrain_success`)."""
 
     seed = attempt_seed(job.seed, attempt)
+    start = None
+    if job.spec.pretrain.start == "implicit":  # the implicit stage first: its own cache entry, same sub-seed
+        stage = replace(job, spec=job.spec.model_copy(update={"pretrain": job.spec.pretrain.start_stage()}))
+        start = torch.load(store.pretrain_weights(ensure_pretrained(stage, store, progress, attempt)), weights_only=True)
     key = pretrain_key(job.spec, seed)
     with store.pretrain_lock(key):
         cached = store.cached_pretrain(key)
         if cached is None:
             inner = RunRecorder()
-            result = pretrain(job.spec, seed, inner.logger("pretrain"), progress, device=job.device)
+            result = pretrain(job.spec, seed, inner.logger("pretrain"), progress, device=job.device, start=start)
             info = {"final_xi": result.final_xi, "final_loss": result.final_loss,
                     "measures": pretrain_success.measure_state(job.spec, seed, result.state), "seed": seed,
                     "nonfinite_replaced": result.nonfinite_replaced, "key": key,

@@ -145,6 +145,14 @@ class PretrainSpec(Spec):
         0.5, le=1.0, json_schema_extra=ADDED,
         description="success test: the input reach R^2 (median over output features, ncactl.reach) must exceed "
                     "this (outputs blind to the observation fail)")
+    start: Literal["fresh", "implicit"] = Field(
+        "fresh", json_schema_extra=ADDED,
+        description="explicit methods: start from a fresh NCA (the thesis) or from the seed's implicit pre-training "
+                    "(ours; its cache entry, `start_steps` steps): the explicit loss then reshapes C(r) of an NCA whose "
+                    "outputs already see the input, which a fresh start never reached (docs/method.md section 3)")
+    start_steps: int = Field(
+        3000, ge=1, json_schema_extra=ADDED,
+        description="start implicit: the implicit stage's steps (3000, the implicit variant's, so the two share it)")
     gate_methods: tuple[Literal["standard", "implicit", "explicit", "explicit-target"], ...] = Field(
         ("explicit", "explicit-target"), json_schema_extra=ADDED,
         description="methods whose runs are success-gated: up to `attempts` pre-trainings, control training "
@@ -157,6 +165,14 @@ class PretrainSpec(Spec):
     def explicit(self) -> bool:
         """Whether the method trains on the driven record's correlation (explicit or explicit-target)."""
         return self.method in ("explicit", "explicit-target")
+
+    def start_stage(self) -> "PretrainSpec":
+        """With ``start: implicit``, the implicit pre-training this one starts from: the same spec with
+        method implicit, ``start_steps`` steps and no explicit task (the implicit variant's, where the
+        explicit-only fields keep their defaults)."""
+        return self.model_copy(update=dict(method="implicit", start="fresh", steps=self.start_steps,
+                                           start_steps=type(self).model_fields["start_steps"].default,
+                                           explicit_task_weight=0.0))
 
     @property
     def gated(self) -> bool:
@@ -171,6 +187,8 @@ class PretrainSpec(Spec):
             raise ValueError("batch must not exceed pool_size")
         if self.explicit_task_weight > 0 and not self.explicit:
             raise ValueError("explicit_task_weight applies to the explicit methods only")
+        if self.start != "fresh" and not self.explicit:
+            raise ValueError("start applies to the explicit methods only")
         return self
 
 

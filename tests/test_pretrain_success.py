@@ -189,3 +189,26 @@ def test_a_gated_pretraining_experiment_stores_its_failure_as_a_done_measurement
     summary = store.manifest(folder)["summary"]
     assert (summary["pretrain_attempts"], summary["pretrain_attempt"], summary["pretrain_succeeded"]) == (2, 1, False)
     assert set(summary) >= {"pretrain_decay", "pretrain_variance", "pretrain_reach", "pretrain_xi_ok"}
+
+
+def test_an_implicit_start_runs_the_implicit_stage_first_under_the_implicit_key(make_spec, tmp_path) -> None:
+    from ncactl.protocol import ensure_pretrained
+
+    spec = make_spec({"pretrain": {"method": "explicit-target", "start": "implicit", "start_steps": 3, "steps": 0}})
+    implicit = make_spec({"pretrain": {"method": "implicit", "steps": 3}})
+    store = Store(tmp_path)
+    cached = ensure_pretrained(Job(spec, seed=0), store, lambda step, total: None)
+    stage = store.cache / pretrain_key(implicit, 0)
+    assert stage.is_dir() and cached != stage  # the implicit stage is the implicit variant's own entry
+    start, result = (torch.load(folder / "weights.pt", weights_only=True) for folder in (stage, cached))
+    assert all(torch.equal(start[k], result[k]) for k in start)  # 0 explicit steps: the start itself
+    fresh = build_nca(spec, 0).snapshot()
+    assert not all(torch.equal(start[k], fresh[k]) for k in start)
+    ensure_pretrained(Job(spec, seed=0), store, lambda step, total: None, attempt=1)
+    assert (store.cache / pretrain_key(implicit, attempt_seed(0, 1))).is_dir()  # an attempt redraws both stages
+
+
+def test_a_start_belongs_to_the_explicit_methods(make_spec) -> None:
+    with pytest.raises(ValueError, match="start applies to the explicit methods only"):
+        make_spec({"pretrain": {"method": "implicit", "start": "implicit"}})
+    assert make_spec({"pretrain": {"method": "explicit", "start": "implicit"}}).pretrain.start_stage().method == "implicit"
