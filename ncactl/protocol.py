@@ -14,7 +14,6 @@ are abandoned without a trace, and :class:`~ncactl.interrupts.Interrupted` says 
 
 from __future__ import annotations
 
-
 import io
 import multiprocessing
 import time
