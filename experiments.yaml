@@ -160,7 +160,7 @@ experiments:
   lunarlander:
     table: "Figs. 19-20"
     title: DDQN vs ES on LunarLander-v3, 3x budget (explicit pre-training)
-    variants: [ddqn, es]
+    variants: [ddqn, es, ddqn-explicit-target, es-explicit-target]
     overrides:
       env: {id: LunarLander-v3}
       pretrain: {method: explicit}
