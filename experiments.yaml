@@ -110,7 +110,7 @@ variants:
 experiments:
   pretraining:
     table: "Figs. 13-14, 16"
-    title: pre-training loss and correlation length of the three methods (new architecture)
+    title: pre-training loss, correlation length and success test of each method (new architecture; explicit-target is ours)
     variants: [standard, implicit, explicit, explicit-target]
     overrides: {stage: pretrain}
   table1:
