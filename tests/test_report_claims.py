@@ -6,7 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ncactl.report.claims import Claim, claims_table, difference_ci
+from ncactl.report.claims import Claim, claims_table
+from ncactl.report.stats import difference_ci
 
 
 def runs(experiment: str, scores: dict[str, list[float]], **columns: dict[str, list]) -> pd.DataFrame:

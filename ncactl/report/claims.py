@@ -24,9 +24,9 @@ from typing import Literal
 
 import numpy as np
 import pandas as pd
-import scipy.stats
 
 from ncactl.env_facts import ENV_INFO
+from ncactl.report.stats import difference_ci
 
 __all__ = ["CLAIMS", "Claim", "claims_table", "VERDICT_RULE"]
 
@@ -102,18 +102,6 @@ def _scores(runs: pd.DataFrame, variant: str, column: str = "mean_score") -> np.
         return np.array([])
     values = pd.to_numeric(runs.loc[runs["variant"] == variant, column], errors="coerce").to_numpy(float)
     return values[np.isfinite(values)]
-
-
-def difference_ci(a: np.ndarray, b: np.ndarray, n_boot: int, seed: int) -> tuple[float, float, float]:
-    """mean(a) - mean(b) and its percentile bootstrap interval, each sample resampled on its own."""
-
-    def difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-        return np.mean(x, axis=axis) - np.mean(y, axis=axis)
-
-    interval = scipy.stats.bootstrap((a, b), difference, n_resamples=n_boot, confidence_level=0.95,
-                                     method="percentile", vectorized=True, paired=False,
-                                     rng=np.random.default_rng(seed)).confidence_interval
-    return float(difference(a, b)), float(interval.low), float(interval.high)
 
 
 def _compared(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int):

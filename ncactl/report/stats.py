@@ -19,6 +19,7 @@ __all__ = [
     "CI",
     "bootstrap_band",
     "bootstrap_ci",
+    "difference_ci",
     "iqm",
     "percent",
 ]
@@ -102,6 +103,25 @@ def bootstrap_ci(
     interval = scipy.stats.bootstrap((a,), statistic, n_resamples=n_boot, confidence_level=confidence,
                                      method="percentile", vectorized=True, rng=_rng(seed)).confidence_interval
     return CI(estimate, float(interval.low), float(interval.high))
+
+
+def difference_ci(a: np.ndarray, b: np.ndarray, n_boot: int = 2000, seed: int | np.random.Generator = 0,
+                  confidence: float = 0.95) -> tuple[float, float, float]:
+    """mean(a) - mean(b) and its percentile bootstrap interval, each sample's runs resampled on their own.
+
+    Args:
+        a, b: (n_a,), (n_b,) one value per run, at least two each.
+    Returns:
+        (difference, low, high).
+    """
+
+    def difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+        return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+    interval = scipy.stats.bootstrap((a, b), difference, n_resamples=n_boot, confidence_level=confidence,
+                                     method="percentile", vectorized=True, paired=False,
+                                     rng=_rng(seed)).confidence_interval
+    return float(difference(a, b)), float(interval.low), float(interval.high)
 
 
 def bootstrap_band(
