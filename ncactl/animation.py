@@ -63,7 +63,7 @@ def write_gif(spec: RunSpec, nca: NCA, path: Path, env_seed: int, max_steps: int
     for i, c in enumerate(top):
         axes[i + 1].set_title(f"channel {c}")
     figure.colorbar(channels[0], ax=list(axes[1:]), shrink=0.8, label="cell value (both channels)")
-    heading = figure.suptitle(title)
+    figure.suptitle(title)
     for axis in axes:
         axis.set_xticks([])
         axis.set_yticks([])
@@ -73,7 +73,6 @@ def write_gif(spec: RunSpec, nca: NCA, path: Path, env_seed: int, max_steps: int
         for artist, c in zip(channels, top, strict=True):
             artist.set_data(stack[frame, c])
         axes[0].set_title(f"step {frame + 1}, score {scores[frame]:g}")
-        heading.set_text(title)
         return [image, *channels]
 
     animation = FuncAnimation(figure, draw, frames=len(pictures), blit=False)

@@ -411,9 +411,12 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None,
             ensure_writable_folder(results, f"results directory {results} is not writable (the MLflow mirror lives there)")
         except StoreError as error:
             fail(str(error))
-    stored = [scaled.scale for scaled in Store(results).scales() if scaled.runs.is_dir()]
-    if scale is not None and scale not in stored:
-        fail(f"no runs at scale {scale} under {results}; scales with runs: {', '.join(stored) or 'none'}")
+    if scale is not None:
+        from ncactl.commands.report import scales_with_runs
+
+        stored = scales_with_runs(results)
+        if scale not in stored:
+            fail(f"no runs at scale {scale} under {results}; scales with runs: {', '.join(stored) or 'none'}")
     added = mirror(Store(results, scale or FULL_SCALE), mlflow_uri, only_scale=scale is not None)
     console.print(f"{added} runs mirrored to MLflow (artifacts and MLflow's log beside its database; "
                   f"`mlflow ui --backend-store-uri {mlflow_uri or f'sqlite:///{results}/mlflow.db'}`)",

@@ -104,44 +104,40 @@ def _scores(runs: pd.DataFrame, variant: str, column: str = "mean_score") -> np.
     return values[np.isfinite(values)]
 
 
-def _compared(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int):
+def _compared(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, tuple[float, float] | None]:
+    """The two averages and their difference's interval as text, and the interval (None: not run)."""
     a, b = _scores(runs, claim.a), _scores(runs, claim.b)
     if a.size < 2 or b.size < 2:
-        return None, f"{_n(a)} and {_n(b)} done runs", "not run"
+        return f"{a.size} and {b.size} done runs", None
     diff, low, high = difference_ci(a, b, n_boot, seed)
-    text = (f"{a.mean():.0f} vs {b.mean():.0f} ({a.size} and {b.size} runs): "
-            f"difference {diff:+.0f} ({low:+.0f} to {high:+.0f})")
-    return (low, high), text, None
-
-
-def _n(values: np.ndarray) -> int:
-    return int(values.size)
+    return (f"{a.mean():.0f} vs {b.mean():.0f} ({a.size} and {b.size} runs): "
+            f"difference {diff:+.0f} ({low:+.0f} to {high:+.0f})"), (low, high)
 
 
 def _greater(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, str]:
-    interval, text, verdict = _compared(claim, runs, n_boot, seed)
+    text, interval = _compared(claim, runs, n_boot, seed)
     if interval is None:
-        return text, verdict
+        return text, "not run"
     low, high = interval
     return text, "replicates" if low > 0 else "does not" if high < 0 else "inconclusive"
 
 
 def _similar(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, str]:
-    interval, text, verdict = _compared(claim, runs, n_boot, seed)
+    text, interval = _compared(claim, runs, n_boot, seed)
     if interval is None:
-        return text, verdict
+        return text, "not run"
     low, high = interval
     rates = [_scores(runs, v, "success").mean() for v in (claim.a, claim.b)]
     text += f"; success {rates[0]:.0%} vs {rates[1]:.0%}"
     if high < 0:
         return text, "does not"
-    return text, "replicates" if low <= 0 <= high and min(rates) >= 0.5 else "inconclusive"
+    return text, "replicates" if low <= 0 and min(rates) >= 0.5 else "inconclusive"
 
 
 def _reliability(claim: Claim, runs: pd.DataFrame, n_boot: int, seed: int) -> tuple[str, str]:
     a, b = _scores(runs, claim.a, "pretrain_succeeded"), _scores(runs, claim.b, "pretrain_succeeded")
     if a.size < 2 or b.size < 2:
-        return f"{_n(a)} and {_n(b)} pre-trainings judged", "not run"
+        return f"{a.size} and {b.size} pre-trainings judged", "not run"
     text = f"success test passed: {a.mean():.0%} vs {b.mean():.0%} ({a.size} and {b.size} runs)"
     if a.mean() >= b.mean():
         return text, "does not"
