@@ -106,6 +106,10 @@ variants:
   implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
   implicit-q-scale5: {<<: *implicit, nca: {q_scale: 5.0}}
   implicit-dueling: {<<: *implicit, nca: {q_readout: dueling}}   # value at q_scale, action gap at advantage_scale 5
+  # ours: advantage learning (alpha 0.9: action gap ~10x); the NCA did not resolve the failure reward's gap (0.5-1% of Q)
+  # by MSE in distillation, and did once the loss was on the gap alone (docs/training-loop.md)
+  mlp-advantage0.9: {<<: *mlp, ddqn: {advantage_learning: 0.9}}
+  implicit-advantage0.9: {<<: *implicit, ddqn: {advantage_learning: 0.9}}
 
 experiments:
   pretraining:
@@ -152,7 +156,7 @@ experiments:
     variants: [mlp, mlp-reward-env, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
-               implicit-lattices1, implicit-q-scale5, implicit-dueling]
+               implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9]
     baselines: [mlp, implicit]
     overrides:
       seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol

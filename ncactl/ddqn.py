@@ -12,7 +12,9 @@ One loop, read top to bottom. Per optimisation step:
    the same configurations ``L_i`` that evaluated ``s`` (docs/method.md; option ``next_lattice:
    after`` starts s' from the lattice after processing s instead, the Bellman backup of a
    recurrent controller whose memory is the lattice).
-   Q* is optionally clamped to the reward's value range (``target_clip``).
+   Q* is optionally clamped to the reward's value range (``target_clip``), and optionally
+   lowered by ``advantage_learning`` alpha times the taken action's gap to the best,
+   ``max_b Q(s, b, L_i) - Q(s, a, L_i)`` (the policy's detached Q on each lattice).
    The loss is the MSE (or Huber, ``td_loss``) summed over the N lattices, plus the bound
    penalty; gradients norm-clipped (or normalised per tensor, ``grad_norm``); AdamW; Polyak
    averaging (tau) of the target network after every step;
@@ -98,13 +100,25 @@ def td_targets(policy: NCA, target: NCA, lattices: Tensor, next_obs: Tensor, rew
         return reward + (1.0 - done) * gamma * q_next
 
 
-def td_error_loss(q_taken: Tensor, q_star: Tensor, kind: str) -> Tensor:
-    """The policy loss: per-lattice loss against Q* [B], mean over transitions, summed over lattices.
+def advantage_correction(q_s: Tensor, action: Tensor, alpha: float) -> Tensor:
+    """``alpha * (max_b Q(s, b) - Q(s, a))`` per lattice: what advantage learning takes off Q*.
 
     Args:
-        q_taken: [B, N] Q_policy(s, a, L_i); q_star: [B].
+        q_s: [B, N, A] the policy's Q on every lattice (detached); action: long [B].
+    Returns:
+        [B, N], zero where the taken action is the greedy one.
     """
-    error = q_taken - q_star.unsqueeze(1)
+    taken = q_s.gather(2, action.view(-1, 1, 1).expand(-1, q_s.shape[1], 1)).squeeze(2)
+    return alpha * (q_s.amax(dim=2) - taken)
+
+
+def td_error_loss(q_taken: Tensor, q_star: Tensor, kind: str) -> Tensor:
+    """The policy loss: per-lattice loss against Q*, mean over transitions, summed over lattices.
+
+    Args:
+        q_taken: [B, N] Q_policy(s, a, L_i); q_star: [B] (one target per transition) or [B, N].
+    """
+    error = q_taken - (q_star.unsqueeze(1) if q_star.dim() == 1 else q_star)
     per_entry = error.square() if kind == "mse" else F.smooth_l1_loss(error, torch.zeros_like(error), reduction="none")
     return per_entry.mean(dim=0).sum()
 
@@ -162,6 +176,9 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
                         reward, done, d.gamma, n, fire)
     if d.target_clip is not None:
         q_star = q_star.clamp(*d.target_clip)
+    if d.advantage_learning:
+        q_star = q_star.unsqueeze(1) - advantage_correction(q[:, 0].detach().view(d.batch, n, -1), action,
+                                                            d.advantage_learning)
     td_loss = td_error_loss(q_taken, q_star, d.td_loss)
     loss = td_loss + bound_penalty(after_s, spec.nca)
     if not torch.isfinite(loss):

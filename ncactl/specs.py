@@ -238,6 +238,12 @@ class DDQNSpec(Spec):
         description="(low, high): clamp every TD target Q* to the value range the reward allows (ours; none: "
                     "unclamped, CODE_VERSION 0.3.0). Under reward failure Q lies in [-1, 0], and bootstrapping "
                     "alone let the mean Q drift to +0.4..0.9 (docs/training-loop.md)")
+    advantage_learning: float = Field(
+        0.0, ge=0.0, lt=1.0, json_schema_extra=ADDED,
+        description="alpha of the advantage-learning target (ours; Baird 1999, Bellemare et al. 2016; 0: eq. 8 as "
+                    "the thesis): Q* - alpha * (max_b Q(s, b, L_i) - Q(s, a, L_i)) with the policy's own detached Q on "
+                    "each lattice, which widens the action gap about 1 / (1 - alpha)-fold; the NCA does not resolve a "
+                    "gap of 0.5-1% of Q under MSE (docs/training-loop.md)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")

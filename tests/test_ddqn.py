@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -11,7 +13,7 @@ from ncactl import ddqn, records
 from ncactl.ddqn import epsilon, polyak, td_targets, train_ddqn
 from ncactl.env_facts import ENV_INFO
 from ncactl.envs import EnvPool
-from ncactl.nca import NCA, random_lattices
+from ncactl.nca import NCA, LatticePool, random_lattices
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import EVAL_SEED_OFFSET
 
@@ -318,3 +320,48 @@ def test_target_clip_clamps_every_td_target_into_its_range(make_spec, monkeypatc
     expected = raw if clip is None else raw.clamp(*clip)
     for q_star in seen:
         assert torch.equal(q_star, expected)
+
+
+def test_advantage_correction_is_alpha_times_the_taken_actions_gap_to_the_best():
+    q_s = torch.tensor([[[0.0, -0.5], [-0.2, -0.1]],    # transition 0, lattices 0 and 1
+                        [[1.0, 3.0], [2.0, 2.0]]])      # transition 1
+    action = torch.tensor([1, 0])
+    expected = 0.5 * torch.tensor([[0.5, 0.0], [2.0, 0.0]])
+    assert torch.allclose(ddqn.advantage_correction(q_s, action, 0.5), expected)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.9])
+def test_advantage_learning_lowers_each_lattices_target_by_the_taken_actions_gap(make_spec, monkeypatch, alpha):
+    """With alpha the loss sees Q* - alpha * (max_b Q(s, b, L_i) - Q(s, a, L_i)) per lattice; with 0 the plain Q*."""
+    spec = make_spec({"ddqn": {"advantage_learning": alpha}})
+    b, n = spec.ddqn.batch, spec.ddqn.lattices
+    policy = NCA(spec.nca, 4, 2, torch.Generator().manual_seed(0))
+    target = copy.deepcopy(policy)
+    optimiser = torch.optim.AdamW(policy.parameters(), lr=spec.ddqn.lr)
+    pool = LatticePool(spec.ddqn.lattice_pool, spec.nca, torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(2)
+    action = torch.randint(0, 2, (b,), generator=g)
+    batch = (torch.rand(b, 4, generator=g), action, torch.zeros(b), torch.rand(b, 4, generator=g), torch.zeros(b))
+    raw = torch.linspace(-1.0, 0.0, b)
+    seen = {}
+    real_step, real_loss = ddqn.run_env_step, ddqn.td_error_loss
+
+    def step(*args, **kwargs):
+        after, q = real_step(*args, **kwargs)
+        seen["q_s"] = q.detach()[:, 0].view(b, n, -1)
+        return after, q
+
+    def loss(q_taken, q_star, kind):
+        seen["q_star"] = q_star.clone()
+        return real_loss(q_taken, q_star, kind)
+
+    monkeypatch.setattr(ddqn, "run_env_step", step)
+    monkeypatch.setattr(ddqn, "td_targets", lambda *args: raw.clone())
+    monkeypatch.setattr(ddqn, "td_error_loss", loss)
+    ddqn.learn(policy, target, optimiser, pool, batch, None, spec, torch.Generator().manual_seed(3), 1)
+    q_s = seen["q_s"]
+    taken = q_s.gather(2, action.view(b, 1, 1).expand(b, n, 1)).squeeze(2)
+    gap = q_s.amax(dim=2) - taken
+    assert bool((gap > 0).any())  # some taken actions are not the greedy ones, so the test can fail
+    expected = raw if alpha == 0.0 else raw.unsqueeze(1) - alpha * gap
+    assert torch.equal(seen["q_star"], expected)

@@ -47,7 +47,8 @@ def greedy_accuracy(spec: RunSpec, state: dict, n: int = 512) -> float:
     {"nca": {"network": "mlp"}, "ddqn": {"steps": 200}},
     # 8 NCA steps: the 6x6 lattice's output cell is 2 cells from obs_0's input cell at fire rate 0.5
     {"nca": {"steps": 8}, "ddqn": {"lattice_regime": "acting"}},
-], ids=["mlp", "tiny-nca"])
+    {"nca": {"steps": 8}, "ddqn": {"lattice_regime": "acting", "advantage_learning": 0.9}},
+], ids=["mlp", "tiny-nca", "tiny-nca-advantage-learning"])
 def test_ddqn_learns_a_contextual_bandit(network):
     spec = bandit_spec(network)
     start = fresh(spec)
