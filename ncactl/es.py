@@ -299,7 +299,8 @@ def train_es(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         population = optimiser.ask()
         seeds = episode_seeds(eval_rng, es.episodes, evaluation=True)  # [E], shared by every individual
         episodes = run_episodes({k: v.to(device) for k, v in population.params.items()}, nca, spec.env.id,
-                                np.repeat(seeds[:, None], len(population), axis=1), spec.env.max_steps)
+                                np.repeat(seeds[:, None], len(population), axis=1), spec.env.max_steps,
+                                overflow_ends=es.overflow_ends)
         fitness = optimiser.tell(episodes.score.mean(axis=0))  # [P]
         best = int(truncation_select(fitness, 1)[0])
         best_fitness = float(fitness[best])

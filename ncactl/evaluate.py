@@ -82,7 +82,8 @@ def damage_mask(batch: int, height: int, width: int, generator: RandomSource) ->
 
 @torch.inference_mode()
 def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_steps: int,
-                 condition: Condition = Condition(), record_frames: bool = False) -> Episodes:
+                 condition: Condition = Condition(), record_frames: bool = False,
+                 overflow_ends: float | None = None) -> Episodes:
     """Greedy episodes for P parameter sets at once.
 
     Args:
@@ -90,6 +91,8 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         seeds: int [E, P] env seeds (episode e of member p): each seeds its reset and its own
             random stream (lattice, fire masks, condition; module doc).
         record_frames: keep the lattice after every env step (episode 0, member 0).
+        overflow_ends: end an episode, before it acts, once any value of its lattice exceeds
+            this in magnitude (the ES option ``es.overflow_ends``); None: never.
     Returns:
         Episodes with score and length [E, P].
     """
@@ -122,6 +125,9 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         if frames is not None and running[0] == 0:
             frames.append(x[0, 0].clone())
         actions[running] = q.argmax(dim=-1).reshape(-1).cpu().numpy()
+        if overflow_ends is not None:
+            overflowed = (x.abs().flatten(2).amax(dim=2) > overflow_ends).reshape(-1).cpu().numpy()
+            env.alive[running[overflowed]] = False  # ended here: not stepped, scored as it stands
         obs, _, done = env.step(actions)
         if done.all():
             break

@@ -278,6 +278,11 @@ class ESSpec(Spec):
     rule: Literal["lognormal", "literal"] = Field(
         "lognormal", description="strategy update: log-normal (default) or the paper's additive exp rule")
     episodes: int = Field(2, ge=1, description="episodes per fitness evaluation")
+    overflow_ends: float | None = Field(
+        None, gt=0.0, json_schema_extra=ADDED,
+        description="end a fitness episode once any lattice value exceeds this in magnitude (ours; none: the "
+                    "thesis's fitness, steps survived). The ES has no bound penalty, and its best individuals "
+                    "survived by a diverging lattice's changing outputs (docs/method.md section 5)")
 
     @model_validator(mode="after")
     def _even_parents(self) -> "ESSpec":

@@ -64,3 +64,22 @@ def test_episode_streams_give_each_row_its_own_stream_across_blocks_and_removals
     assert not torch.equal(EpisodeStreams([7]).rand((1, 64)), EpisodeStreams([70]).rand((1, 64)))
     with pytest.raises(ValueError, match="episodes"):
         streams.rand((3, 4))
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_overflow_ends_an_episode_once_its_lattice_leaves_the_threshold(tiny_spec, members) -> None:
+    """``overflow_ends``: a threshold no lattice reaches changes nothing; one every lattice passes
+    ends each episode before its first step; in between, episodes end no later than without it."""
+    ncas = [_random_nca(tiny_spec, seed) for seed in range(members)]
+    params = stack_params([{k: v.detach() for k, v in n.params.items()} for n in ncas])
+    seeds = np.repeat(episode_seeds(numpy_rng(4, "eval"), 4, evaluation=True)[:, None], members, axis=1)
+
+    def play(threshold):
+        return run_episodes(params, ncas[0], "CartPole-v1", seeds, 200, overflow_ends=threshold)
+
+    free = play(None)
+    np.testing.assert_array_equal(play(1e30).length, free.length)
+    assert (play(1e-12).length == 0).all()
+    cut = play(0.5)
+    assert (cut.length <= free.length).all()
+    assert (cut.length < free.length).any(), "the threshold must bite for the test to mean anything"
