@@ -83,7 +83,10 @@ variants:
     # sign of its response to the pole angle from one fresh lattice to the next, and 2 episodes could not see it.
     es: &es_fitness {episodes: 4}
   ddqn-explicit-target: {control: ddqn, pretrain: *explicit_target}   # ours: Table V's DDQN from a start that passes
-  es-explicit-target: {control: es, es: *es_fitness, pretrain: *explicit_target}   # ours: Table V's ES from it
+  # ours: Table V's ES from it, mutation sigma0 0.05: from the stored explicit-target seed 0 start (scratch, CODE_VERSION
+  # 0.4.0, 50 generations) best fitness 353 (still rising) against 81 at sigma0 0.02; the stored sigma0 0.2 runs reached
+  # 66 / 56 / 55 on seeds 0-2, their best individuals surviving on a diverging lattice (docs/method.md section 5)
+  es-explicit-target: {control: es, es: {episodes: 4, sigma0: 0.05}, pretrain: *explicit_target}
 
   # the sensitivity experiment (ours): each variant changes one open setting of the loop from the defaults,
   # on the mlp control or on the new architecture after implicit pre-training
