@@ -15,6 +15,7 @@ from ncactl.env_facts import ENV_INFO
 from ncactl.nca import io_cells, parameter_count
 from ncactl.specs import (
     DDQNSpec,
+    ESSpec,
     Experiments,
     NCASpec,
     PretrainSpec,
@@ -285,7 +286,7 @@ def test_an_added_field_at_its_default_leaves_every_content_hash_as_before_it_ex
     assert "explicit_task_weight" not in spec.hash_payload()["pretrain"]
     assert "explicit_task_weight" in spec.model_dump()["pretrain"]
     before = spec.model_dump(mode="json")
-    for section, model in (("nca", NCASpec), ("pretrain", PretrainSpec), ("ddqn", DDQNSpec)):
+    for section, model in (("nca", NCASpec), ("pretrain", PretrainSpec), ("ddqn", DDQNSpec), ("es", ESSpec)):
         for name, field in model.model_fields.items():  # every field added since runs were stored
             if isinstance(field.json_schema_extra, dict) and field.json_schema_extra.get("added"):
                 del before[section][name]
