@@ -83,9 +83,9 @@ variants:
     # sign of its response to the pole angle from one fresh lattice to the next, and 2 episodes could not see it.
     es: &es_fitness {episodes: 4}
   ddqn-explicit-target: {control: ddqn, pretrain: *explicit_target}   # ours: Table V's DDQN from a start that passes
-  # ours: Table V's ES from it, mutation sigma0 0.05: from the stored explicit-target seed 0 start (scratch, CODE_VERSION
-  # 0.4.0, 50 generations) best fitness 353 (still rising) against 81 at sigma0 0.02; the stored sigma0 0.2 runs reached
-  # 66 / 56 / 55 on seeds 0-2, their best individuals surviving on a diverging lattice (docs/method.md section 5)
+  # ours: Table V's ES from it, mutation sigma0 0.05. Seeds 0-2 (CODE_VERSION 0.4.0, 50 generations): best fitness
+  # 353 / 39 / 23 at sigma0 0.05 against 66 / 56 / 55 at 0.2 (81 at 0.02, seed 0): one seed climbs, the others do not,
+  # so the difference is not measured; 0.05 is kept for the seed that learns (docs/method.md section 5)
   es-explicit-target: {control: es, es: {episodes: 4, sigma0: 0.05}, pretrain: *explicit_target}
 
   # the sensitivity experiment (ours): each variant changes one open setting of the loop from the defaults,
