@@ -50,6 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ncactl import records
+from ncactl.env_facts import CARTPOLE_X_LIMIT
 from ncactl.envs import EnvPool, scale_observation
 from ncactl.evaluate import run_episodes
 from ncactl.nca import NCA, LatticePool, bound_penalty, build_nca, random_lattices, run_env_step, stack_params
@@ -57,6 +58,17 @@ from ncactl.records import EvalRow, TrainingResult
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
 from ncactl.specs import RunSpec
+
+
+def learning_reward(d, env_reward: float, terminated: bool, next_obs: np.ndarray) -> float:
+    """The reward stored for learning under ``d.reward`` (DDQNSpec); ``next_obs`` raw, CartPole's x first."""
+    if d.reward == "env":
+        return env_reward
+    if terminated:
+        return -1.0
+    if d.reward == "failure":
+        return 0.0
+    return -(1.0 - d.gamma) * float(np.sin(np.pi * next_obs[0] / (2 * CARTPOLE_X_LIMIT))) ** 2
 
 
 def epsilon(step: int, spec) -> float:
@@ -237,8 +249,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                 x, q = run_env_step(policy.stacked(), x, torch.from_numpy(scaled).view(1, 1, -1), policy, fire)
             action = int(explore.integers(policy.n_actions)) if explore.random() < eps else int(q[0, 0].argmax())
             next_obs, reward, terminated, truncated = envs.step(slot, action)
-            if d.reward == "failure":
-                reward = -1.0 if terminated else 0.0
+            reward = learning_reward(d, reward, terminated, next_obs)
             memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
                        before[0, 0].cpu().numpy() if persistent else None)
             if terminated or truncated:

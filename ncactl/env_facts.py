@@ -56,9 +56,12 @@ class EnvInfo:
 # (Variengien et al. multiplied CartPole observations by [2.0, 0.25, 4.0, 0.15] instead, which
 # maps the same ranges to about [-4.8, 4.8] x [-0.5, 0.5] x [-0.84, 0.84] x [-0.45, 0.45].)
 # The thresholds are the thesis's (docs/method.md section 7); the bandit's are ours.
+CARTPOLE_X_LIMIT = 2.4
+"""CartPole's cart position at which an episode terminates (m)."""
+
 ENV_INFO: dict[str, EnvInfo] = {
     CARTPOLE: EnvInfo(obs_dim=4, n_actions=2, max_steps=DEFAULT_MAX_STEPS,
-                      obs_scale=_frozen([2.4, 2.0, 0.2095, 3.0]),
+                      obs_scale=_frozen([CARTPOLE_X_LIMIT, 2.0, 0.2095, 3.0]),
                       success_low=150.0, success_high=500.0, score="steps"),
     LUNARLANDER: EnvInfo(obs_dim=8, n_actions=4, max_steps=DEFAULT_MAX_STEPS,
                          obs_scale=_frozen([1.0, 1.5, 1.5, 1.5, 1.5, 2.5, 1.0, 1.0]),

@@ -228,11 +228,13 @@ class DDQNSpec(Spec):
         0, ge=0, json_schema_extra=ADDED,
         description="transitions collected (at epsilon eps_start) before the first optimisation step; "
                     "at least batch (0: batch, CODE_VERSION 0.2.0)")
-    reward: Literal["env", "failure"] = Field(
+    reward: Literal["env", "failure", "failure-centred"] = Field(
         "env", json_schema_extra=ADDED,
         description="the reward learning sees (ours; validation always scores the environment's): env = the "
                     "environment's (CODE_VERSION 0.2.0); failure = -1 on a terminating step and 0 otherwise, "
-                    "CartPole's survival task with Q = 0 for a state that never fails (CartPole-v1 only)")
+                    "CartPole's survival task with Q = 0 for a state that never fails; failure-centred = failure "
+                    "plus -(1 - gamma) sin^2(pi x / 4.8) on every other step (Variengien's cos^2 position reward, "
+                    "shifted and scaled so that Q stays in [-1, 0]) (both CartPole-v1 only)")
     target_clip: tuple[float, float] | None = Field(
         None, json_schema_extra=ADDED,
         description="(low, high): clamp every TD target Q* to the value range the reward allows (ours; none: "
@@ -313,8 +315,9 @@ class RunSpec(Spec):
 
     @model_validator(mode="after")
     def _failure_reward_is_cartpole(self) -> "RunSpec":
-        if self.ddqn.reward == "failure" and self.env.id != CARTPOLE:
-            raise ValueError("ddqn.reward: failure is CartPole's survival reward; use env for " + self.env.id)
+        if self.ddqn.reward != "env" and self.env.id != CARTPOLE:
+            raise ValueError(f"ddqn.reward: {self.ddqn.reward} is a CartPole survival reward; use env for "
+                             + self.env.id)
         return self
 
     @model_validator(mode="after")

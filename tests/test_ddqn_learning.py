@@ -13,6 +13,7 @@ import torch
 
 from ncactl import ddqn
 from ncactl.ddqn import learning_lattices, train_ddqn
+from ncactl.env_facts import CARTPOLE_X_LIMIT
 from ncactl.envs import EnvPool
 from ncactl.nca import NCA, LatticePool, random_lattices, run_env_step
 from ncactl.replay import ReplayMemory
@@ -194,27 +195,34 @@ def test_learning_starts_after_that_many_transitions(make_spec, monkeypatch, sta
     assert starts <= before_first_step[0] - 1 <= starts + spec.ddqn.env_steps  # plus the first step's act
 
 
-@pytest.mark.parametrize("reward", ["env", "failure"])
+@pytest.mark.parametrize("reward", ["env", "failure", "failure-centred"])
 def test_the_failure_reward_is_minus_one_on_termination_and_zero_otherwise(make_spec, monkeypatch, reward):
+    """failure-centred adds -(1 - gamma) sin^2(pi x / 4.8) on living steps, x the cart position reached."""
     spec = make_spec({"ddqn": {"reward": reward, "steps": 60, "env_pool": 2, "validate_every": 100}})
-    stored: list[tuple[float, bool]] = []
+    stored: list[tuple[float, bool, float]] = []
     add = ReplayMemory.add
 
     def spy(self, obs, action, r, next_obs, done, lattice=None):
-        stored.append((r, done))
+        stored.append((r, done, float(next_obs[0]) * CARTPOLE_X_LIMIT))  # next_obs is scaled by x / 2.4
         return add(self, obs, action, r, next_obs, done, lattice)
 
     monkeypatch.setattr(ReplayMemory, "add", spy)
     train_ddqn(spec, 0, fresh(spec))
-    terminal = [r for r, done in stored if done]
-    living = [r for r, done in stored if not done]
+    terminal = [r for r, done, _ in stored if done]
+    living = [(r, x) for r, done, x in stored if not done]
     assert terminal and living  # random early CartPole play both survives and fails
     if reward == "env":
-        assert set(terminal) == set(living) == {1.0}
+        assert set(terminal) == {r for r, _ in living} == {1.0}
+    elif reward == "failure":
+        assert set(terminal) == {-1.0} and {r for r, _ in living} == {0.0}
     else:
-        assert set(terminal) == {-1.0} and set(living) == {0.0}
+        assert set(terminal) == {-1.0}
+        expected = [-(1 - spec.ddqn.gamma) * np.sin(np.pi * x / 4.8) ** 2 for _, x in living]
+        assert np.allclose([r for r, _ in living], expected, rtol=1e-5, atol=1e-9)
+        assert min(r for r, _ in living) < 0.0  # the cart moved off centre
 
 
-def test_the_failure_reward_is_only_for_cartpole(make_spec):
+@pytest.mark.parametrize("reward", ["failure", "failure-centred"])
+def test_the_failure_reward_is_only_for_cartpole(make_spec, reward):
     with pytest.raises(ValueError, match="CartPole"):
-        RunSpec.model_validate(deep_merge(TINY, {"env": {"id": "LunarLander-v3"}, "ddqn": {"reward": "failure"}}))
+        RunSpec.model_validate(deep_merge(TINY, {"env": {"id": "LunarLander-v3"}, "ddqn": {"reward": reward}}))
