@@ -113,6 +113,10 @@ variants:
   # by MSE in distillation, and did once the loss was on the gap alone (docs/training-loop.md)
   mlp-advantage0.9: {<<: *mlp, ddqn: {advantage_learning: 0.9}}
   implicit-advantage0.9: {<<: *implicit, ddqn: {advantage_learning: 0.9}}
+  # ours: Variengien's position reward under the failure reward (the mlp's curves fail by cart drift, beyond
+  # gamma 0.99's horizon; docs/training-loop.md), alone and with the shorter horizon that widens the action gap
+  mlp-reward-centred: {<<: *mlp, ddqn: {reward: failure-centred}}
+  mlp-centred-gamma0.95: {<<: *mlp, ddqn: {reward: failure-centred, gamma: 0.95}}
 
 experiments:
   pretraining:
@@ -159,7 +163,8 @@ experiments:
     variants: [mlp, mlp-reward-env, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
-               implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9]
+               implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
+               mlp-reward-centred, mlp-centred-gamma0.95]
     baselines: [mlp, implicit]
     overrides:
       seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol
