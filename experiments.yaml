@@ -117,6 +117,11 @@ variants:
   # gamma 0.99's horizon; docs/training-loop.md), alone and with the shorter horizon that widens the action gap
   mlp-reward-centred: {<<: *mlp, ddqn: {reward: failure-centred}}
   mlp-centred-gamma0.95: {<<: *mlp, ddqn: {reward: failure-centred, gamma: 0.95}}
+  # ours: every action's Q trained per transition, each from its own simulated step (settable CartPole), the action
+  # gap weighted 1e4 against the value: in distillation the NCA learned the teacher's policy only with the loss on the
+  # gap (agreement 0.77-0.85 against 0.44-0.50 for MSE on Q; docs/training-loop.md)
+  mlp-all-actions: {<<: *mlp, ddqn: {backup: all-actions, gap_weight: 1.0e+4}}
+  implicit-all-actions: {<<: *implicit, ddqn: {backup: all-actions, gap_weight: 1.0e+4}}
 
 experiments:
   pretraining:
@@ -164,7 +169,7 @@ experiments:
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
-               mlp-reward-centred, mlp-centred-gamma0.95]
+               mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions]
     baselines: [mlp, implicit]
     overrides:
       seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol

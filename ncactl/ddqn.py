@@ -71,6 +71,15 @@ def learning_reward(d, env_reward: float, terminated: bool, next_obs: np.ndarray
     return -(1.0 - d.gamma) * float(np.sin(np.pi * next_obs[0] / (2 * CARTPOLE_X_LIMIT))) ** 2
 
 
+def every_outcome(envs: EnvPool, slot: int, n_actions: int, spec: RunSpec) -> tuple[np.ndarray, ...]:
+    """Every action's step from the slot's state, the slot left as it was: (scaled next_obs [A, D],
+    learning reward [A], terminated [A]) as float32 (the all-actions backup)."""
+    steps = [envs.peek(slot, a) for a in range(n_actions)]
+    return (np.stack([scale_observation(spec.env.id, obs2) for obs2, _, _ in steps]),
+            np.array([learning_reward(spec.ddqn, r, term, obs2) for obs2, r, term in steps], np.float32),
+            np.array([term for _, _, term in steps], np.float32))
+
+
 def epsilon(step: int, spec) -> float:
     """Linear epsilon schedule over optimisation steps."""
     fraction = min(1.0, step / spec.eps_steps)
@@ -110,6 +119,41 @@ def td_targets(policy: NCA, target: NCA, lattices: Tensor, next_obs: Tensor, rew
         greedy = q[:, 0].argmax(dim=-1, keepdim=True)  # [B*N, 1]
         q_next = q[:, 1].gather(1, greedy).view(-1, n_lattices).mean(dim=1)  # [B]
         return reward + (1.0 - done) * gamma * q_next
+
+
+def all_action_targets(policy: NCA, target: NCA, start: Tensor, outcomes: tuple[Tensor, ...], gamma: float,
+                       n_lattices: int, generator: torch.Generator) -> Tensor:
+    """Eq. 8 for every action's own outcome from s, each evaluated on the transition's N lattices.
+
+    Args:
+        start: [B*N, 1, C, H, W] (detached), transition-major; outcomes: (next_obs [B, A, D],
+            reward [B, A], done [B, A]).
+    Returns:
+        Q* [B, A].
+    """
+    next_obs, reward, done = outcomes
+    b, a = reward.shape
+    rest = start.shape[1:]
+    lattices = start.view(b, 1, n_lattices, *rest).expand(b, a, n_lattices, *rest).reshape(-1, *rest)
+    obs = next_obs.unsqueeze(2).expand(b, a, n_lattices, next_obs.shape[-1]).reshape(-1, 1, next_obs.shape[-1])
+    q_star = td_targets(policy, target, lattices, obs, reward.reshape(-1), done.reshape(-1), gamma, n_lattices,
+                        generator)
+    return q_star.view(b, a)
+
+
+def all_action_loss(q_s: Tensor, q_star: Tensor, gap_weight: float) -> Tensor:
+    """The all-actions loss: value error squared plus ``gap_weight`` x the action gaps' squared error.
+
+    ``(mean_a Q - mean_a Q*)^2 + gap_weight * mean_a ((Q_a - mean Q) - (Q*_a - mean Q*))^2`` per
+    lattice, mean over transitions, summed over lattices; gap_weight 1 is the MSE over all actions.
+
+    Args:
+        q_s: [B, N, A] Q_policy(s, ., L_i); q_star: [B, A].
+    """
+    target = q_star.unsqueeze(1)
+    value_error = q_s.mean(dim=-1) - target.mean(dim=-1)  # [B, N]
+    gap_error = (q_s - q_s.mean(dim=-1, keepdim=True)) - (target - target.mean(dim=-1, keepdim=True))
+    return (value_error.square() + gap_weight * gap_error.square().mean(dim=-1)).mean(dim=0).sum()
 
 
 def advantage_correction(q_s: Tensor, action: Tensor, alpha: float) -> Tensor:
@@ -169,13 +213,14 @@ def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[
 
 def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: LatticePool,
           batch: tuple[Tensor, ...], stored: np.ndarray | None, spec: RunSpec, fire: torch.Generator,
-          step: int) -> tuple[float, float]:
+          step: int, outcomes: tuple[Tensor, ...] | None = None) -> tuple[float, float]:
     """One learning step (module doc, step 2) on a transition batch; returns (TD loss, mean Q taken).
 
     Args:
         batch: (obs [B, D], action long [B], reward [B], next_obs [B, D], done [B]), on any device
             (moved to the pool's, where the networks are);
-        stored: the persistent regime's lattices [B, C, H, W] that preceded each observation, else None.
+        stored: the persistent regime's lattices [B, C, H, W] that preceded each observation, else None;
+        outcomes: the all-actions backup's (next_obs [B, A, D], reward [B, A], done [B, A]), else None.
     """
     d, n = spec.ddqn, spec.ddqn.lattices
     obs, action, reward, next_obs, done = (t.to(pool.device) for t in batch)
@@ -184,14 +229,21 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
     after_s, q = run_env_step(policy.stacked(), x, obs.repeat_interleave(n, 0).unsqueeze(1), policy, fire)
     q_taken = q[:, 0].gather(1, action.repeat_interleave(n).unsqueeze(1)).view(d.batch, n)
     start = x if d.next_lattice == "same" else after_s
-    q_star = td_targets(policy, target, start.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
-                        reward, done, d.gamma, n, fire)
+    if outcomes is not None:
+        q_star = all_action_targets(policy, target, start.detach(), tuple(o.to(pool.device) for o in outcomes),
+                                    d.gamma, n, fire)
+    else:
+        q_star = td_targets(policy, target, start.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
+                            reward, done, d.gamma, n, fire)
     if d.target_clip is not None:
         q_star = q_star.clamp(*d.target_clip)
     if d.advantage_learning:
         q_star = q_star.unsqueeze(1) - advantage_correction(q[:, 0].detach().view(d.batch, n, -1), action,
                                                             d.advantage_learning)
-    td_loss = td_error_loss(q_taken, q_star, d.td_loss)
+    if outcomes is not None:
+        td_loss = all_action_loss(q[:, 0].view(d.batch, n, -1), q_star, d.gap_weight)
+    else:
+        td_loss = td_error_loss(q_taken, q_star, d.td_loss)
     loss = td_loss + bound_penalty(after_s, spec.nca)
     if not torch.isfinite(loss):
         raise records.TrainingDiverged(f"DDQN loss became {float(loss)} at step {step}")
@@ -227,8 +279,9 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     # persistent regime: one lattice per environment-pool slot, living as long as its episode
     slot_lattices = LatticePool(d.env_pool, spec.nca, lattice_gen, device) if persistent else None
     envs = EnvPool(spec.env.id, d.env_pool, spec.env.max_steps, numpy_rng(seed, "env"))
+    all_actions = d.backup == "all-actions"
     memory = ReplayMemory(policy.n_obs, d.early_memory, d.memory, d.early_fraction,
-                          policy.spec_shape() if persistent else None)
+                          policy.spec_shape() if persistent else None, policy.n_actions if all_actions else None)
     explore, replay, eval_rng = numpy_rng(seed, "explore"), numpy_rng(seed, "replay"), numpy_rng(seed, "eval")
     fire = torch_generator(seed, "fire")
     result = TrainingResult(state={}, best_state=copy.deepcopy(initial_state))
@@ -248,10 +301,11 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
             with torch.no_grad():
                 x, q = run_env_step(policy.stacked(), x, torch.from_numpy(scaled).view(1, 1, -1), policy, fire)
             action = int(explore.integers(policy.n_actions)) if explore.random() < eps else int(q[0, 0].argmax())
+            outcomes = every_outcome(envs, slot, policy.n_actions, spec) if all_actions else None
             next_obs, reward, terminated, truncated = envs.step(slot, action)
             reward = learning_reward(d, reward, terminated, next_obs)
             memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
-                       before[0, 0].cpu().numpy() if persistent else None)
+                       before[0, 0].cpu().numpy() if persistent else None, outcomes)
             if terminated or truncated:
                 ended = True
                 break
@@ -270,8 +324,9 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         acting_absmax = act(step)
         drawn = memory.sample_index(d.batch, replay)
         batch = tuple(torch.from_numpy(a) for a in memory.take(drawn))
+        outcomes = tuple(torch.from_numpy(a[drawn]) for a in memory.outcomes) if all_actions else None
         td_loss, q_mean = learn(policy, target, optimiser, lattices, batch,
-                                memory.lattice[drawn] if persistent else None, spec, fire, step)
+                                memory.lattice[drawn] if persistent else None, spec, fire, step, outcomes)
         values = {records.TRAIN_TD_LOSS: td_loss, records.TRAIN_EPSILON: epsilon(step, d),
                   records.TRAIN_Q_MEAN: q_mean}
         if d.lattice_regime != "pool":

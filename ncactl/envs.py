@@ -170,6 +170,19 @@ class EnvPool:
             self._obs[slot] = obs2
         return obs2.copy(), float(reward), bool(terminated), bool(truncated)
 
+    def peek(self, slot: int, action: int) -> tuple[np.ndarray, float, bool]:
+        """The step ``action`` would make from slot ``slot``, leaving the slot as it was (settable pools only).
+
+        Returns:
+            (obs2 float32 [obs_dim], reward, terminated): what :meth:`step` would return.
+        """
+        if not self.settable:
+            raise ValueError("peek needs a settable pool (CartPole)")
+        state, elapsed = self._states[slot].copy(), self._elapsed[slot]
+        obs2, reward, terminated, _ = self._step_settable(slot, int(action))
+        self._states[slot], self._elapsed[slot] = state, elapsed
+        return np.asarray(obs2, dtype=np.float32), float(reward), bool(terminated)
+
     def _step_settable(self, slot: int, action: int) -> tuple[np.ndarray, float, bool, bool]:
         core = self._env.unwrapped
         core.state = self._states[slot].copy()

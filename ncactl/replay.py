@@ -19,10 +19,14 @@ class ReplayMemory:
     """
 
     def __init__(self, obs_dim: int, early_size: int, main_size: int, early_fraction: float,
-                 lattice_shape: tuple[int, int, int] | None = None):
+                 lattice_shape: tuple[int, int, int] | None = None, n_actions: int | None = None):
         self.early_size, self.main_size, self.early_fraction = early_size, main_size, early_fraction
         capacity = early_size + main_size
         self.lattice = np.zeros((capacity, *lattice_shape), np.float32) if lattice_shape else None
+        # with n_actions: every action's outcome from obs (the all-actions backup)
+        self.outcomes = None if n_actions is None else (np.zeros((capacity, n_actions, obs_dim), np.float32),
+                                                        np.zeros((capacity, n_actions), np.float32),
+                                                        np.zeros((capacity, n_actions), np.float32))
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros(capacity, np.int64)
@@ -37,10 +41,12 @@ class ReplayMemory:
         return self.n_early + self.n_main
 
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, done: bool,
-            lattice: np.ndarray | None = None) -> None:
+            lattice: np.ndarray | None = None, outcomes: tuple[np.ndarray, ...] | None = None) -> None:
         """Store one transition; ``done`` means terminated (no bootstrap), not truncated.
 
         ``lattice`` [C, H, W]: the lattice before ``obs`` was processed (memories with a lattice_shape).
+        ``outcomes``: (next_obs [A, D], reward [A], done [A]) of every action from ``obs`` (memories
+        with n_actions).
         """
         self.n_added += 1
         if self.n_early < self.early_size:
@@ -54,6 +60,9 @@ class ReplayMemory:
         self.next_obs[slot], self.done[slot] = next_obs, float(done)
         if self.lattice is not None:
             self.lattice[slot] = lattice
+        if self.outcomes is not None:
+            for stored, value in zip(self.outcomes, outcomes, strict=True):
+                stored[slot] = value
 
     def sample_index(self, batch: int, rng: np.random.Generator) -> np.ndarray:
         """Indices [batch] of a batch: the early share first, then the main share."""

@@ -246,6 +246,16 @@ class DDQNSpec(Spec):
                     "the thesis): Q* - alpha * (max_b Q(s, b, L_i) - Q(s, a, L_i)) with the policy's own detached Q on "
                     "each lattice, which widens the action gap about 1 / (1 - alpha)-fold; the NCA does not resolve a "
                     "gap of 0.5-1% of Q under MSE (docs/training-loop.md)")
+    backup: Literal["taken", "all-actions"] = Field(
+        "taken", json_schema_extra=ADDED,
+        description="which actions' Q a transition trains (ours for all-actions): taken = the taken action's, eq. 8 "
+                    "(the thesis); all-actions = every action's, each with its own target from the settable "
+                    "simulator's step from s (CartPole only), so the loss sees the action gap directly")
+    gap_weight: float = Field(
+        1.0, ge=0.0, json_schema_extra=ADDED,
+        description="with backup all-actions: the loss is (mean_a Q - mean_a Q*)^2 + gap_weight * mean_a of the "
+                    "squared error of Q_a - mean Q against Q*_a - mean Q* (1: the MSE over all actions). In "
+                    "distillation the NCA learned the policy only with the gap weighted (docs/training-loop.md)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
@@ -268,6 +278,10 @@ class DDQNSpec(Spec):
             raise ValueError("fresh_lattices must not exceed batch * lattices")
         if self.target_clip is not None and not self.target_clip[0] < self.target_clip[1]:
             raise ValueError("target_clip must be (low, high) with low < high")
+        if self.backup == "taken" and self.gap_weight != 1.0:
+            raise ValueError("gap_weight needs backup: all-actions")
+        if self.backup == "all-actions" and (self.advantage_learning or self.td_loss != "mse"):
+            raise ValueError("backup all-actions takes neither advantage_learning nor td_loss huber")
         return self
 
 
@@ -317,6 +331,9 @@ class RunSpec(Spec):
     def _failure_reward_is_cartpole(self) -> "RunSpec":
         if self.ddqn.reward != "env" and self.env.id != CARTPOLE:
             raise ValueError(f"ddqn.reward: {self.ddqn.reward} is a CartPole survival reward; use env for "
+                             + self.env.id)
+        if self.ddqn.backup == "all-actions" and self.env.id != CARTPOLE:
+            raise ValueError("ddqn.backup: all-actions steps a settable simulator, CartPole's; use taken for "
                              + self.env.id)
         return self
 

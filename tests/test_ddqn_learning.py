@@ -13,12 +13,13 @@ import torch
 
 from ncactl import ddqn
 from ncactl.ddqn import learning_lattices, train_ddqn
-from ncactl.env_facts import CARTPOLE_X_LIMIT
+from ncactl.env_facts import CARTPOLE_X_LIMIT, ENV_INFO
 from ncactl.envs import EnvPool
 from ncactl.nca import NCA, LatticePool, random_lattices, run_env_step
 from ncactl.replay import ReplayMemory
 from ncactl.specs import RunSpec, deep_merge
 from tests.conftest import TINY
+from tests.test_ddqn import cartpole_step
 
 BANDIT = {"env": {"id": "ContextualBandit-v0", "max_steps": 1}, "pretrain": {"method": "none"},
           "ddqn": {"steps": 300, "batch": 32, "lattices": 1, "lattice_pool": 64, "early_memory": 64,
@@ -125,9 +126,9 @@ def test_persistent_lattices_follow_their_episode_and_are_stored_with_each_trans
         events.append(("ended", out[2] or out[3]))
         return out
 
-    def spy_add(self, obs, action, reward, next_obs, done, lattice=None):
+    def spy_add(self, obs, action, reward, next_obs, done, lattice=None, outcomes=None):
         events.append(("stored", lattice.copy(), obs.copy()))
-        return add(self, obs, action, reward, next_obs, done, lattice)
+        return add(self, obs, action, reward, next_obs, done, lattice, outcomes)
 
     def spy_run(params, x, obs, nca, generator, update_noise=0.0):
         out = env_step(params, x, obs, nca, generator, update_noise)
@@ -202,9 +203,9 @@ def test_the_failure_reward_is_minus_one_on_termination_and_zero_otherwise(make_
     stored: list[tuple[float, bool, float]] = []
     add = ReplayMemory.add
 
-    def spy(self, obs, action, r, next_obs, done, lattice=None):
+    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None):
         stored.append((r, done, float(next_obs[0]) * CARTPOLE_X_LIMIT))  # next_obs is scaled by x / 2.4
-        return add(self, obs, action, r, next_obs, done, lattice)
+        return add(self, obs, action, r, next_obs, done, lattice, outcomes)
 
     monkeypatch.setattr(ReplayMemory, "add", spy)
     train_ddqn(spec, 0, fresh(spec))
@@ -226,3 +227,67 @@ def test_the_failure_reward_is_minus_one_on_termination_and_zero_otherwise(make_
 def test_the_failure_reward_is_only_for_cartpole(make_spec, reward):
     with pytest.raises(ValueError, match="CartPole"):
         RunSpec.model_validate(deep_merge(TINY, {"env": {"id": "LunarLander-v3"}, "ddqn": {"reward": reward}}))
+
+
+def test_the_all_actions_backup_stores_every_actions_outcome_from_the_observation(make_spec, monkeypatch):
+    """The taken action's outcome is the stored transition; the other's is one physics step from obs."""
+    spec = make_spec({"ddqn": {"backup": "all-actions", "gap_weight": 10.0, "reward": "failure-centred",
+                               "steps": 40, "env_pool": 2, "validate_every": 100}})
+    stored: list[tuple] = []
+    add = ReplayMemory.add
+
+    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None):
+        stored.append((np.array(obs), action, r, np.array(next_obs), done, tuple(np.array(o) for o in outcomes)))
+        return add(self, obs, action, r, next_obs, done, lattice, outcomes)
+
+    monkeypatch.setattr(ReplayMemory, "add", spy)
+    train_ddqn(spec, 0, fresh(spec))
+    scale = ENV_INFO["CartPole-v1"].obs_scale.astype(np.float64)
+    assert len(stored) > spec.ddqn.steps
+    for obs, action, r, next_obs, done, (next_all, reward_all, done_all) in stored:
+        assert next_all.shape == (2, 4) and reward_all.shape == done_all.shape == (2,)
+        np.testing.assert_array_equal(next_all[action], next_obs)
+        assert reward_all[action] == np.float32(r) and done_all[action] == float(done)
+        physics, fell = cartpole_step(obs * scale, 1 - action)
+        np.testing.assert_allclose(next_all[1 - action] * scale, physics, atol=1e-4)
+        assert done_all[1 - action] == float(fell)
+
+
+def test_all_action_targets_are_eq8_for_each_actions_outcome(make_spec):
+    """On deterministic lattices (fire rate 1) each action's Q* is td_targets on that action's next obs."""
+    spec = make_spec({"nca": {"fire_rate": 1.0}})
+    policy = NCA(spec.nca, 4, 2, torch.Generator().manual_seed(0))
+    target = NCA(spec.nca, 4, 2, torch.Generator().manual_seed(1))
+    b, n, g = 3, 2, torch.Generator().manual_seed(2)
+    start = random_lattices(b * n, spec.nca, g).unsqueeze(1)
+    next_obs = torch.rand(b, 2, 4, generator=g) - 0.5
+    reward, done = -torch.rand(b, 2, generator=g), torch.tensor([[0.0, 1.0], [0.0, 0.0], [1.0, 0.0]])
+    q_star = ddqn.all_action_targets(policy, target, start, (next_obs, reward, done), 0.9, n, g)
+    for a in range(2):
+        alone = ddqn.td_targets(policy, target, start, next_obs[:, a].repeat_interleave(n, 0).unsqueeze(1),
+                                reward[:, a], done[:, a], 0.9, n, g)
+        torch.testing.assert_close(q_star[:, a], alone, rtol=1e-5, atol=1e-6)
+    assert q_star[0, 1] == reward[0, 1] and q_star[2, 0] == reward[2, 0]  # no bootstrap after a failure
+
+
+def test_all_action_loss_splits_value_and_gap():
+    q_s = torch.tensor([[[0.2, -0.1], [0.0, 0.3]]])  # [B=1, N=2, A=2]
+    q_star = torch.tensor([[0.1, 0.0]])
+    mse = ((q_s - q_star.unsqueeze(1)) ** 2).mean(dim=-1).mean(dim=0).sum()
+    torch.testing.assert_close(ddqn.all_action_loss(q_s, q_star, 1.0), mse)
+    # by hand, gap_weight 4: lattice 0 value error 0, gap errors +-0.1; lattice 1 value error 0.1, gaps -+0.2
+    torch.testing.assert_close(ddqn.all_action_loss(q_s, q_star, 4.0), torch.tensor(4 * 0.01 + 0.01 + 4 * 0.04))
+    shifted = q_s + torch.tensor([0.05, -0.05])  # a gap change, the mean kept: invisible at gap_weight 0
+    torch.testing.assert_close(ddqn.all_action_loss(shifted, q_star, 0.0), ddqn.all_action_loss(q_s, q_star, 0.0))
+
+
+@pytest.mark.parametrize("ddqn_fields", [{"gap_weight": 2.0}, {"backup": "all-actions", "advantage_learning": 0.5},
+                                         {"backup": "all-actions", "td_loss": "huber"}])
+def test_gap_weight_and_all_actions_reject_what_they_cannot_combine(ddqn_fields):
+    with pytest.raises(ValueError):
+        RunSpec.model_validate(deep_merge(TINY, {"ddqn": ddqn_fields}))
+
+
+def test_the_all_actions_backup_is_only_for_cartpole():
+    with pytest.raises(ValueError, match="settable"):
+        RunSpec.model_validate(deep_merge(TINY, {"env": {"id": "LunarLander-v3"}, "ddqn": {"backup": "all-actions"}}))

@@ -132,6 +132,26 @@ def test_cartpole_pool_keeps_a_step_count_per_slot():
     assert n_truncated > 5
 
 
+def test_peek_returns_the_step_and_leaves_the_slot_as_it_was():
+    pool = EnvPool(CARTPOLE, 3, 40, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    peeked = 0
+    for _ in range(300):
+        slot, obs = pool.sample()
+        action = int(rng.integers(2))
+        other = pool.peek(slot, 1 - action)
+        seen = pool.peek(slot, action)
+        np.testing.assert_array_equal(pool._obs[slot], obs)  # the slot has not moved
+        obs2, reward, terminated, truncated = pool.step(slot, action)
+        np.testing.assert_array_equal(seen[0], obs2)
+        assert seen[1:] == (reward, terminated)
+        assert not np.array_equal(other[0], obs2)  # the other force moves the cart differently
+        peeked += 1
+    assert peeked == 300
+    with pytest.raises(ValueError, match="settable"):
+        EnvPool(CARTPOLE, 2, 40, np.random.default_rng(0), settable=False).peek(0, 0)
+
+
 def test_cartpole_pool_transitions_follow_gymnasium_physics():
     pool = EnvPool(CARTPOLE, 3, 2000, np.random.default_rng(5))
     ref = make_env(CARTPOLE).unwrapped
