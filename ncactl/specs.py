@@ -328,7 +328,7 @@ class RunSpec(Spec):
         return self
 
     @model_validator(mode="after")
-    def _failure_reward_is_cartpole(self) -> "RunSpec":
+    def _cartpole_only_options(self) -> "RunSpec":
         if self.ddqn.reward != "env" and self.env.id != CARTPOLE:
             raise ValueError(f"ddqn.reward: {self.ddqn.reward} is a CartPole survival reward; use env for "
                              + self.env.id)
