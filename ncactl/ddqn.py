@@ -54,6 +54,7 @@ from ncactl.env_facts import CARTPOLE_X_LIMIT
 from ncactl.envs import EnvPool, scale_observation
 from ncactl.evaluate import run_episodes
 from ncactl.nca import NCA, LatticePool, bound_penalty, build_nca, random_lattices, run_env_step, stack_params
+from ncactl.nstep import NStepAccumulator
 from ncactl.records import EvalRow, TrainingResult
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator
@@ -101,14 +102,15 @@ def polyak(target: NCA, policy: NCA, tau: float) -> None:
 
 
 def td_targets(policy: NCA, target: NCA, lattices: Tensor, next_obs: Tensor, reward: Tensor, done: Tensor,
-               gamma: float, n_lattices: int, generator: torch.Generator) -> Tensor:
+               gamma: float | Tensor, n_lattices: int, generator: torch.Generator) -> Tensor:
     """Eq. 8 averaged over the lattice configurations, with ``(1 - done)``.
 
     Policy and target networks step the same lattices as a population of two (one call).
 
     Args:
         lattices: [B*N, 1, C, H, W] (detached) that evaluate s'; next_obs: [B*N, 1, D];
-        reward, done: [B]. Rows are ordered transition-major: row b*N + i is transition b, lattice i.
+        reward, done: [B]; gamma: a float, or [B] per transition (an n-step backup's gamma^m).
+        Rows are ordered transition-major: row b*N + i is transition b, lattice i.
     Returns:
         Q* [B].
     """
@@ -213,14 +215,16 @@ def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[
 
 def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: LatticePool,
           batch: tuple[Tensor, ...], stored: np.ndarray | None, spec: RunSpec, fire: torch.Generator,
-          step: int, outcomes: tuple[Tensor, ...] | None = None) -> tuple[float, float]:
+          step: int, outcomes: tuple[Tensor, ...] | None = None,
+          discount: Tensor | None = None) -> tuple[float, float]:
     """One learning step (module doc, step 2) on a transition batch; returns (TD loss, mean Q taken).
 
     Args:
         batch: (obs [B, D], action long [B], reward [B], next_obs [B, D], done [B]), on any device
             (moved to the pool's, where the networks are);
         stored: the persistent regime's lattices [B, C, H, W] that preceded each observation, else None;
-        outcomes: the all-actions backup's (next_obs [B, A, D], reward [B, A], done [B, A]), else None.
+        outcomes: the all-actions backup's (next_obs [B, A, D], reward [B, A], done [B, A]), else None;
+        discount: [B] each backup's gamma^m with ``n_step`` > 1, else None (gamma).
     """
     d, n = spec.ddqn, spec.ddqn.lattices
     obs, action, reward, next_obs, done = (t.to(pool.device) for t in batch)
@@ -234,7 +238,7 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
                                     d.gamma, n, fire)
     else:
         q_star = td_targets(policy, target, start.detach(), next_obs.repeat_interleave(n, 0).unsqueeze(1),
-                            reward, done, d.gamma, n, fire)
+                            reward, done, d.gamma if discount is None else discount.to(pool.device), n, fire)
     if d.target_clip is not None:
         q_star = q_star.clamp(*d.target_clip)
     if d.advantage_learning:
@@ -282,6 +286,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     all_actions = d.backup == "all-actions"
     memory = ReplayMemory(policy.n_obs, d.early_memory, d.memory, d.early_fraction,
                           policy.spec_shape() if persistent else None, policy.n_actions if all_actions else None)
+    backups = NStepAccumulator(d.n_step, d.gamma, d.env_pool)
     explore, replay, eval_rng = numpy_rng(seed, "explore"), numpy_rng(seed, "replay"), numpy_rng(seed, "eval")
     fire = torch_generator(seed, "fire")
     result = TrainingResult(state={}, best_state=copy.deepcopy(initial_state))
@@ -304,8 +309,9 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
             outcomes = every_outcome(envs, slot, policy.n_actions, spec) if all_actions else None
             next_obs, reward, terminated, truncated = envs.step(slot, action)
             reward = learning_reward(d, reward, terminated, next_obs)
-            memory.add(scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
-                       before[0, 0].cpu().numpy() if persistent else None, outcomes)
+            for b in backups.push(slot, scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
+                                  truncated, before[0, 0].cpu().numpy() if persistent else None, outcomes):
+                memory.add(b.obs, b.action, b.reward, b.next_obs, b.done, b.lattice, b.outcomes, b.discount)
             if terminated or truncated:
                 ended = True
                 break
@@ -325,8 +331,9 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         drawn = memory.sample_index(d.batch, replay)
         batch = tuple(torch.from_numpy(a) for a in memory.take(drawn))
         outcomes = tuple(torch.from_numpy(a[drawn]) for a in memory.outcomes) if all_actions else None
+        discount = torch.from_numpy(memory.discount[drawn]) if d.n_step > 1 else None
         td_loss, q_mean = learn(policy, target, optimiser, lattices, batch,
-                                memory.lattice[drawn] if persistent else None, spec, fire, step, outcomes)
+                                memory.lattice[drawn] if persistent else None, spec, fire, step, outcomes, discount)
         values = {records.TRAIN_TD_LOSS: td_loss, records.TRAIN_EPSILON: epsilon(step, d),
                   records.TRAIN_Q_MEAN: q_mean}
         if d.lattice_regime != "pool":

@@ -32,6 +32,7 @@ class ReplayMemory:
         self.action = np.zeros(capacity, np.int64)
         self.reward = np.zeros(capacity, np.float32)
         self.done = np.zeros(capacity, np.float32)
+        self.discount = np.zeros(capacity, np.float32)  # gamma^m of an m-step backup (ncactl.nstep)
         self.n_early = 0
         self.n_main = 0
         self.n_added = 0  # transitions ever added, including those the ring buffer has dropped
@@ -41,12 +42,13 @@ class ReplayMemory:
         return self.n_early + self.n_main
 
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, done: bool,
-            lattice: np.ndarray | None = None, outcomes: tuple[np.ndarray, ...] | None = None) -> None:
+            lattice: np.ndarray | None = None, outcomes: tuple[np.ndarray, ...] | None = None,
+            discount: float = 0.0) -> None:
         """Store one transition; ``done`` means terminated (no bootstrap), not truncated.
 
         ``lattice`` [C, H, W]: the lattice before ``obs`` was processed (memories with a lattice_shape).
         ``outcomes``: (next_obs [A, D], reward [A], done [A]) of every action from ``obs`` (memories
-        with n_actions).
+        with n_actions). ``discount``: the bootstrap's gamma^m (kept for n-step backups; unread otherwise).
         """
         self.n_added += 1
         if self.n_early < self.early_size:
@@ -57,7 +59,7 @@ class ReplayMemory:
             self._main_cursor = (self._main_cursor + 1) % self.main_size
             self.n_main = min(self.n_main + 1, self.main_size)
         self.obs[slot], self.action[slot], self.reward[slot] = obs, action, reward
-        self.next_obs[slot], self.done[slot] = next_obs, float(done)
+        self.next_obs[slot], self.done[slot], self.discount[slot] = next_obs, float(done), discount
         if self.lattice is not None:
             self.lattice[slot] = lattice
         if self.outcomes is not None:

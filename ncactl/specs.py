@@ -256,6 +256,11 @@ class DDQNSpec(Spec):
         description="with backup all-actions: the loss is (mean_a Q - mean_a Q*)^2 + gap_weight * mean_a of the "
                     "squared error of Q_a - mean Q against Q*_a - mean Q* (1: the MSE over all actions). In "
                     "distillation the NCA learned the policy only with the gap weighted (docs/training-loop.md)")
+    n_step: int = Field(
+        1, ge=1, json_schema_extra=ADDED,
+        description="steps per backup (ours; 1: eq. 8, the thesis): the target is the discounted sum of n rewards "
+                    "plus gamma^n Q(s_{t+n}), shorter where the episode ended (ncactl/nstep.py), so a failure "
+                    "reaches the actions n steps before it in one backup")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
@@ -282,6 +287,9 @@ class DDQNSpec(Spec):
             raise ValueError("gap_weight needs backup: all-actions")
         if self.backup == "all-actions" and (self.advantage_learning or self.td_loss != "mse"):
             raise ValueError("backup all-actions takes neither advantage_learning nor td_loss huber")
+        if self.n_step > 1 and (self.backup != "taken" or self.next_lattice != "same"):
+            raise ValueError("n_step > 1 needs backup: taken and next_lattice: same (the lattice after s is not "
+                             "the one before s_{t+n})")
         return self
 
 
