@@ -332,3 +332,12 @@ def test_job_hours_count_a_copied_run_only_where_it_ran(tmp_path):
     assert math.isnan(hours["t4"]) and math.isnan(hours["t5"])  # no runs; a run of unknown wall time
     assert math.isnan(hours["all"])
     assert table.loc["all", "done"] == 5 and table.loc["all", "variants"] == 2 + 2 + 1 + 1
+
+
+def test_a_note_shared_by_several_variants_is_written_once_naming_them_all():
+    from ncactl.report.document import _paper_notes
+    runs = pd.DataFrame([_run("s", "mlp", 0, 900.0, True, True, arch="mlp"),
+                         _run("s", "mlp-gamma0.95", 0, 300.0, True, False, arch="mlp"),
+                         _run("s", "implicit", 0, 50.0, False, False)])
+    notes = [line for line in _paper_notes(runs, ["mlp", "mlp-gamma0.95", "implicit"]) if line]
+    assert notes == [f"- `mlp`, `mlp-gamma0.95`: {paper_note(CARTPOLE, 'ddqn', 'mlp')}."]

@@ -310,14 +310,15 @@ def _single(runs: pd.DataFrame, column: str) -> str:
 def _paper_notes(runs: pd.DataFrame, variants: Sequence[str]) -> list[str]:
     if "env" not in runs or "control" not in runs:
         return []
-    notes = []
+    by_note: dict[str, list[str]] = {}  # one line per note, naming every variant it applies to
     for variant in variants:
         vr = runs[runs["variant"] == variant]
         if len(vr):
             arch = str(vr.iloc[0]["arch"]) if "arch" in vr else ""
             note = paper_note(str(vr.iloc[0]["env"]), str(vr.iloc[0]["control"]), arch)
             if note:
-                notes.append(f"- `{variant}`: {note}.")
+                by_note.setdefault(note, []).append(f"`{variant}`")
+    notes = [f"- {', '.join(names)}: {note}." for note, names in by_note.items()]
     return notes + [""] if notes else []
 
 
