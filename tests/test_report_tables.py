@@ -341,3 +341,16 @@ def test_a_note_shared_by_several_variants_is_written_once_naming_them_all():
                          _run("s", "implicit", 0, 50.0, False, False)])
     notes = [line for line in _paper_notes(runs, ["mlp", "mlp-gamma0.95", "implicit"]) if line]
     assert notes == [f"- `mlp`, `mlp-gamma0.95`: {paper_note(CARTPOLE, 'ddqn', 'mlp')}."]
+
+
+def test_variants_run_at_another_scale_are_shown_beside_this_reports_rows(tmp_path):
+    store = _store()
+    long_runs = pd.DataFrame([_run("t1", "old", s, score, True, score > 500, arch="old")
+                              for s, score in enumerate([600.0, 1000.0])])
+    text = write_report(tmp_path / "r", **store, other_scales={"long": long_runs}).read_text()
+    section = text[text.index("## Other scales beside this one"):]
+    assert "| old | (this report) | 2/2 | 50 | 0 | 20.0 (10.0-30.0) |" in section
+    assert "| old | long | 2/2 | 100 | 100 | 800.0 (600.0-1000.0) |" in section
+    assert "| new |" not in section.split("##")[1]  # run at this scale only: not repeated here
+    assert (tmp_path / "r" / "tables" / "scales_t1.csv").is_file()
+    assert "## Other scales" not in write_report(tmp_path / "plain", **store).read_text()

@@ -168,5 +168,22 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
     path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
                         experiments=_experiment_table(experiments, scale), lattices=_lattices(store, frame),
                         extra_figures=extra, missing=stale, notes=notes, findings=findings,
-                        validation_stage="validation")
+                        validation_stage="validation",
+                        other_scales=other_scales(store, experiments) if scale == FULL_SCALE else None)
     return path, problems
+
+
+def other_scales(store: Store, experiments: Experiments) -> dict[str, pd.DataFrame]:
+    """Scale -> its current runs' summaries, for every scale but full that holds current runs
+    (shown beside full in the full report; stale runs left out as in each scale's own report)."""
+    frames = {}
+    for scaled in store.scales():
+        if scaled.scale == FULL_SCALE:
+            continue
+        frame, _ = summaries(scaled)
+        if frame.empty:
+            continue
+        current, _ = stale_runs(frame, experiments, scaled.scale)
+        if current.any():
+            frames[scaled.scale] = frame[current]
+    return frames

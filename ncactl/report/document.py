@@ -50,6 +50,7 @@ def write_report(
     notes: str = "",
     findings: str = "",
     validation_stage: str | None = None,
+    other_scales: Mapping[str, pd.DataFrame] | None = None,
     n_boot: int = 2000,
     seed: int = 0,
 ) -> Path:
@@ -70,6 +71,8 @@ def write_report(
         notes: Markdown put under the title (e.g. scale, machine, code version).
         findings: a hand-written reading of the tables (Markdown), put after the claims and the glossary.
         validation_stage: the evals stage holding validation points (None: all rows).
+        other_scales: scale -> summaries of the same experiments at another scale (e.g. long);
+            the variants run there get a section with their rows beside this report's.
         n_boot, seed: bootstrap resamples and seed for tables and bands.
 
     Returns:
@@ -101,6 +104,7 @@ def write_report(
             n_boot=n_boot,
             seed=seed,
         )
+    lines += _scales_section(summaries, other_scales or {}, experiments, tables_dir, n_boot=n_boot, seed=seed)
     lines += _pretrain_section(metrics, summaries, figures_dir)
     lines += _lattice_section(lattices, experiments, figures_dir)
     lines += _extra_section(extra_figures, out, figures_dir)
@@ -320,6 +324,31 @@ def _paper_notes(runs: pd.DataFrame, variants: Sequence[str]) -> list[str]:
                 by_note.setdefault(note, []).append(f"`{variant}`")
     notes = [f"- {', '.join(names)}: {note}." for note, names in by_note.items()]
     return notes + [""] if notes else []
+
+
+def _scales_section(summaries: pd.DataFrame, other_scales: Mapping[str, pd.DataFrame],
+                    experiments: Mapping[str, Mapping], tables_dir: Path, *, n_boot: int, seed: int) -> list[str]:
+    """Every variant run at another scale: its row there beside its row here (this report's scale)."""
+    parts = []
+    for name, info in experiments.items():
+        ran = [v for v in info.get("variants") or []
+               if any(len(f) and ((f["experiment"] == name) & (f["variant"] == v)).any() for f in other_scales.values())]
+        if not ran:
+            continue
+        by_scale = {scale: compact_table(experiment_table(frame, name, ran, n_boot=n_boot, seed=seed))
+                    for scale, frame in {"(this report)": summaries, **other_scales}.items()}
+        rows = [table.iloc[[i]].assign(scale=scale) for i in range(len(ran)) for scale, table in by_scale.items()
+                if table["runs"].iloc[i] != "0/0"]  # variant by variant, this scale first
+        table = pd.concat(rows, ignore_index=True).drop(columns=["thesis average"], errors="ignore")
+        table = table[["variant", "scale", *[c for c in table.columns if c not in ("variant", "scale")]]]
+        write_table(table, tables_dir, f"scales_{_slug(name)}", caption=f"{_label(name, info)} at every scale")
+        parts += [f"**{_label(name, info)}** (`{name}`).", "", to_markdown(table), ""]
+    if not parts:
+        return []
+    return ["## Other scales beside this one", "",
+            "Variants also run at another scale of experiments.yaml (for example `long`: 3x the paper's DDQN "
+            "steps and ES generations, not the thesis's budget), each beside its row in this report. Each "
+            "scale has its own report with every table and figure.", ""] + parts
 
 
 def _pretrain_section(metrics: pd.DataFrame | None, summaries: pd.DataFrame, figures_dir: Path) -> list[str]:
