@@ -122,6 +122,9 @@ variants:
   # gap (agreement 0.77-0.85 against 0.44-0.50 for MSE on Q; docs/training-loop.md)
   mlp-all-actions: {<<: *mlp, ddqn: {backup: all-actions, gap_weight: 1.0e+4}}
   implicit-all-actions: {<<: *implicit, ddqn: {backup: all-actions, gap_weight: 1.0e+4}}
+  # ours: n-step backups (ddqn.n_step, docs/method.md section 4) against the slow credit assignment of a cart drift
+  mlp-n-step3: {<<: *mlp, ddqn: {n_step: 3}}
+  mlp-n-step5: {<<: *mlp, ddqn: {n_step: 5}}
 
 experiments:
   pretraining:
@@ -169,7 +172,7 @@ experiments:
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
-               mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions]
+               mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
     baselines: [mlp, implicit]
     overrides:
       seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol
