@@ -342,7 +342,7 @@ def _scales_section(summaries: pd.DataFrame, other_scales: Mapping[str, pd.DataF
         table = pd.concat(rows, ignore_index=True).drop(columns=["thesis average"], errors="ignore")
         table = table[["variant", "scale", *[c for c in table.columns if c not in ("variant", "scale")]]]
         write_table(table, tables_dir, f"scales_{_slug(name)}", caption=f"{_label(name, info)} at every scale")
-        parts += [f"**{_label(name, info)}** (`{name}`).", "", to_markdown(table), ""]
+        parts += [f"**{_label(name, info)}** (`{name}`).", "", to_markdown(table).rstrip(), ""]
     if not parts:
         return []
     return ["## Other scales beside this one", "",
