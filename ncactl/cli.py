@@ -28,7 +28,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table  # noqa: E402
 
 from ncactl.interrupts import EXIT_STATUS, Interrupted  # noqa: E402
-from ncactl.options import Backend, Device, OptionsError, ProtocolOptions, Weights  # noqa: E402
+from ncactl.options import CHECKPOINT_EVERY_S, Backend, Device, OptionsError, ProtocolOptions, Weights  # noqa: E402
 from ncactl.specs import SpecError, load_experiments  # noqa: E402
 from ncactl.store import (  # noqa: E402
     CODE_VERSION,
@@ -91,6 +91,9 @@ EvalSeedOpt = Annotated[int, typer.Option("--eval-seed", "--seed", min=0,
 NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`)")]
 SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
 DeviceOpt = Annotated[Device, typer.Option("--device", help="where training runs: cpu, or cuda where a GPU is present (not part of a run's identity)")]
+CheckpointOpt = Annotated[float, typer.Option("--checkpoint-every", min=0.0, metavar="SECONDS",
+                                              help="save a DDQN job's state this often (CartPole): a killed job's rerun resumes there "
+                                                   "with the same result; 0 turns it off")]
 
 
 def mirror(store: Store, uri: str | None, quiet: bool = False, only_scale: bool = False) -> int:
@@ -153,7 +156,8 @@ PROTOCOL_OPTIONS = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, defa
                         ("workers", WorkersOpt, 1), ("backend", BackendOpt, Backend.local), ("ray_address", RayOpt, None),
                         ("force", ForceOpt, False), ("quiet", QuietOpt, False), ("mlflow_uri", MlflowOpt, None),
                         ("no_mlflow", NoMirrorOpt, False), ("variant", VariantOpt, None),
-                        ("skip_failed", SkipFailedOpt, False), ("device", DeviceOpt, Device.cpu))]
+                        ("skip_failed", SkipFailedOpt, False), ("device", DeviceOpt, Device.cpu),
+                        ("checkpoint_every", CheckpointOpt, CHECKPOINT_EVERY_S))]
 """The options every protocol command shares, in the order its help lists them."""
 
 

@@ -50,9 +50,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ncactl import records
+from ncactl.checkpoint import Checkpoint, capture, restore, tensors_of
 from ncactl.env_facts import CARTPOLE_X_LIMIT
 from ncactl.envs import EnvPool, scale_observation
 from ncactl.evaluate import run_episodes
+from ncactl.machine import cpu_model
 from ncactl.nca import NCA, LatticePool, bound_penalty, build_nca, random_lattices, run_env_step, stack_params
 from ncactl.nstep import NStepAccumulator
 from ncactl.records import EvalRow, TrainingResult
@@ -263,11 +265,15 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
 
 def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                log: records.Log = records.no_log,
-               progress: records.Progress = records.no_progress, device: str = "cpu") -> TrainingResult:
+               progress: records.Progress = records.no_progress, device: str = "cpu",
+               checkpoint: Checkpoint | None = None) -> TrainingResult:
     """Train a pre-trained NCA (or the mlp control) with Double DQN; return its weights and validation curve.
 
     The networks, lattices and learning batches live on ``device``; every random draw is made on
-    the CPU, and the returned weights are on the CPU.
+    the CPU, and the returned weights are on the CPU. With ``checkpoint`` (settable environment
+    pools only) the loop saves its whole state when the checkpoint is due and, if the file holds
+    this run's state, resumes from it: the same result as without the interruption
+    (:mod:`ncactl.checkpoint`); ``log`` then receives the restored records first.
 
     Returns:
         the final weights, those of the best validation point, and the validation curve (every
@@ -324,9 +330,29 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         lattices.put_back(index, x[:, 0])
         return float(x.detach().abs().max())
 
+    logged: list[tuple[int, dict[str, float]]] = []
+    stateful = {"policy": policy, "target": target, "optimiser": optimiser, "lattices": lattices,
+                "envs": envs, "memory": memory, "backups": backups, "explore": explore, "replay": replay,
+                "eval": eval_rng, "fire": fire, "lattice_gen": lattice_gen}
+    if persistent:
+        stateful["slot_lattices"] = slot_lattices
+    checkpoint = checkpoint if envs.settable else None
+    saved = checkpoint.load() if checkpoint is not None else None
+    first = 1
+    if saved is not None:
+        restore(stateful, saved["parts"])
+        first, best, logged = saved["step"] + 1, saved["best"], saved["logged"]
+        result.curve_steps, result.curve_scores = saved["curve_steps"], saved["curve_scores"]
+        result.evals = [EvalRow(*row) for row in saved["evals"]]
+        result.best_state = saved["best_state"]
+        result.resumed_from = [*saved["resumed_from"],
+                                                      {"step": saved["step"], "cpu": saved["cpu"], "wall_s": saved["wall_s"]}]
+        started -= saved["wall_s"]
+        for logged_step, values in logged:
+            log(logged_step, values)
     while memory.n_added < max(d.batch, d.learning_starts):  # counted, so a small memory cannot stall it
         act(0)
-    for step in range(1, d.steps + 1):
+    for step in range(first, d.steps + 1):
         acting_absmax = act(step)
         drawn = memory.sample_index(d.batch, replay)
         batch = tuple(torch.from_numpy(a) for a in memory.take(drawn))
@@ -350,7 +376,14 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                 best = score
                 result.best_state = policy.snapshot()
         log(step, values)
+        logged.append((step, values))
         progress(step, d.steps)
+        if checkpoint is not None and step < d.steps and checkpoint.due():
+            checkpoint.save(tensors_of({
+                "step": step, "parts": capture(stateful), "best": best, "logged": logged,
+                "curve_steps": result.curve_steps, "curve_scores": result.curve_scores,
+                "evals": [tuple(row) for row in result.evals], "best_state": result.best_state,
+                "resumed_from": result.resumed_from, "cpu": cpu_model(), "wall_s": time.time() - started}))
     result.nonfinite_replaced = lattices.nonfinite_replaced + (slot_lattices.nonfinite_replaced if persistent else 0)
     values = {records.TRAIN_NONFINITE: float(result.nonfinite_replaced)}
     log(d.steps, values)

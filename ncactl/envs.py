@@ -183,6 +183,20 @@ class EnvPool:
         self._states[slot], self._elapsed[slot] = state, elapsed
         return np.asarray(obs2, dtype=np.float32), float(reward), bool(terminated)
 
+    def state_dict(self) -> dict:
+        """Every slot's state, step count and observation, and the slot / reset generator's state
+        (settable pools only: a live env's state cannot be saved)."""
+        if not self.settable:
+            raise ValueError(f"the state of a {self.env_id} pool cannot be saved (settable pools only)")
+        return {"obs": self._obs.copy(), "states": self._states.copy(), "elapsed": self._elapsed.copy(),
+                "rng": self._rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Load :meth:`state_dict`'s arrays (numpy or tensors) and generator state."""
+        self._obs[:], self._states[:] = np.asarray(state["obs"]), np.asarray(state["states"])
+        self._elapsed[:] = np.asarray(state["elapsed"])
+        self._rng.bit_generator.state = state["rng"]
+
     def _step_settable(self, slot: int, action: int) -> tuple[np.ndarray, float, bool, bool]:
         core = self._env.unwrapped
         core.state = self._states[slot].copy()

@@ -606,6 +606,14 @@ class LatticePool:
             lattices[:fresh] = random_lattices(fresh, self.spec, self.generator).to(self.device)
         return index, lattices
 
+    def state_dict(self) -> dict:
+        """The lattices (on the CPU) and the replacement count; the generator is its owner's to save."""
+        return {"lattices": self.lattices.cpu().clone(), "nonfinite_replaced": self.nonfinite_replaced}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.lattices.copy_(state["lattices"])
+        self.nonfinite_replaced = int(state["nonfinite_replaced"])
+
     def put_back(self, index: Tensor, lattices: Tensor) -> int:
         """Write lattices [batch, C, H, W] back; return how many non-finite ones were replaced."""
         lattices = lattices.detach().to(self.device, copy=True)

@@ -43,6 +43,20 @@ class NStepAccumulator:
         self.n, self.gamma = n, gamma
         self._pending = [deque() for _ in range(n_slots)]
 
+    def state_dict(self) -> dict:
+        """The pending steps of every slot: (obs, action, reward, lattice, outcomes) each."""
+        return {"pending": [list(queue) for queue in self._pending]}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Load :meth:`state_dict`'s steps (their arrays numpy or tensors)."""
+        def arrays(value):
+            if value is None or isinstance(value, int | float):
+                return value
+            if isinstance(value, tuple | list):
+                return tuple(arrays(v) for v in value)
+            return np.asarray(value)
+        self._pending = [deque(tuple(arrays(part) for part in entry) for entry in queue) for queue in state["pending"]]
+
     def push(self, slot: int, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
              terminated: bool, truncated: bool, lattice: np.ndarray | None = None,
              outcomes: tuple[np.ndarray, ...] | None = None) -> list[Backup]:

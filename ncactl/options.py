@@ -13,6 +13,9 @@ from pathlib import Path
 
 from ncactl.store import FULL_SCALE
 
+CHECKPOINT_EVERY_S = 300.0
+"""Seconds between a DDQN job's checkpoints by default (a few tenths of a second each at full scale)."""
+
 
 class Backend(StrEnum):
     """Where jobs run: this process or a local process pool (``local``), or Ray tasks."""
@@ -61,6 +64,8 @@ class ProtocolOptions:
     ray_address: str | None = None
     """Join this Ray cluster (None: a local one)."""
     device: Device = Device.cpu
+    checkpoint_every: float = CHECKPOINT_EVERY_S
+    """Seconds between a DDQN job's checkpoints (0: none; :mod:`ncactl.checkpoint`)."""
     force: bool = False
     """Rerun jobs that are already done."""
     skip_failed: bool = False

@@ -28,28 +28,31 @@ import pandas as pd
 import torch
 
 from ncactl import interrupts, pretrain_success, records
+from ncactl.checkpoint import Checkpoint
 from ncactl.ddqn import train_ddqn
 from ncactl.es import train_es
 from ncactl.evaluate import curve_metrics, run_episodes
 from ncactl.machine import machine_info
 from ncactl.nca import build_nca
-from ncactl.options import Device, ProtocolOptions
+from ncactl.options import CHECKPOINT_EVERY_S, Device, ProtocolOptions
 from ncactl.pretrain import pretrain
 from ncactl.seeding import attempt_seed, episode_seeds, numpy_rng
 from ncactl.specs import Experiments, RunSpec, load_experiments
-from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, scale_suffix, training_key
+from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, run_id, scale_suffix, training_key
 
 
 @dataclass(frozen=True)
 class Job:
     """One (experiment, variant, seed). ``cache_only``: pre-train into the cache and commit no run
     folder (``ncactl pretrain`` of a train experiment, whose run folder belongs to ``ncactl train``).
-    ``device``: where its tensors live (``cpu`` or ``cuda``); not part of the run's identity."""
+    ``device``: where its tensors live (``cpu`` or ``cuda``); not part of the run's identity.
+    ``checkpoint_every``: seconds between a DDQN training's checkpoints (0: none)."""
     spec: RunSpec
     seed: int
     scale: str = FULL_SCALE
     cache_only: bool = False
     device: str = "cpu"
+    checkpoint_every: float = CHECKPOINT_EVERY_S
 
     @property
     def name(self) -> str:
@@ -103,7 +106,8 @@ def protocol_jobs(experiments: Experiments, names: list[str], options: ProtocolO
     experiment's jobs only fill the pre-training cache (``Job.cache_only``)."""
     jobs = expand(experiments, names, scale=options.scale, seeds=options.seeds, seed=options.seed,
                   variants=list(options.variants) if options.variants else None)
-    return [replace(job, cache_only=stage == "pretrain" and job.spec.stage == "train", device=options.device.value)
+    return [replace(job, cache_only=stage == "pretrain" and job.spec.stage == "train", device=options.device.value,
+                    checkpoint_every=options.checkpoint_every)
             for job in jobs]
 
 
@@ -270,26 +274,43 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
     return pd.DataFrame({"channel": grid[0], "row": grid[1], "col": grid[2], "value": lattice.reshape(-1).astype(np.float64)})
 
 
+def job_checkpoint(job: Job, store: Store) -> Checkpoint | None:
+    """The checkpoint of a DDQN job (one file per job and device; None when turned off or not DDQN)."""
+    if job.spec.stage != "train" or job.spec.control != "ddqn" or not job.checkpoint_every:
+        return None
+    return Checkpoint(store.checkpoint_path(job.spec, job.seed, job.device),
+                      key=f"{run_id(job.spec, job.seed)}/{job.device}", every_s=job.checkpoint_every)
+
+
 def execute(job: Job, store: Store, progress: records.Progress = records.no_progress) -> Outcome:
     """Run one job and commit its run folder (done or failed). Never raises for a job failure."""
     spec, started = job.spec, time.time()
     recorder = RunRecorder()
+    checkpoint = job_checkpoint(job, store)
     try:
         state, info = pretrained_state(job, store, recorder, progress)
         model = {"spec": spec.model_dump(mode="json"), "state": state}
         if spec.stage == "pretrain":
             summary = run_summary(spec, [], [], info)
         else:
-            train = train_ddqn if spec.control == "ddqn" else train_es
-            result = train(spec, job.seed, state, recorder.logger("train"), progress, device=job.device)
+            if spec.control == "ddqn":
+                result = train_ddqn(spec, job.seed, state, recorder.logger("train"), progress, device=job.device,
+                                    checkpoint=checkpoint)
+            else:
+                result = train_es(spec, job.seed, state, recorder.logger("train"), progress, device=job.device)
             for row in result.evals:  # records.EvalRow
                 recorder.add_eval("validation", *row)
             summary = run_summary(spec, result.curve_steps, result.curve_scores, info)
+            if result.resumed_from:
+                summary["resumed_from"] = result.resumed_from
             model.update(state=result.state, best_state=result.best_state)
             if spec.nca.network == "nca":  # the mlp control has no lattice to show
                 recorder.tables["lattice"] = final_lattice(spec, job.seed, result.best_state)
+        earlier_s = summary["resumed_from"][-1]["wall_s"] if summary.get("resumed_from") else 0.0
         store.commit_run(spec, job.seed, recorder, status="done", started=started,
-                         model=_tensor_bytes(model), summary=summary, machine=machine_info())
+                         model=_tensor_bytes(model), summary=summary, machine=machine_info(), earlier_s=earlier_s)
+        if checkpoint is not None:
+            checkpoint.discard()
         return Outcome(job.name, "done", wall_s=time.time() - started)
     except Exception as error:  # a job's failure is stored, never allowed to stop the protocol
         _raise_if_interrupted(error)
@@ -298,6 +319,8 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         info = error.info if isinstance(error, PretrainingFailed) else {}
         store.commit_run(spec, job.seed, recorder, status="failed", reason=reason, started=started,
                          summary={"traceback": detail, **run_summary(spec, [], [], info)}, machine=machine_info())
+        if checkpoint is not None:  # a failure is deterministic: resuming would fail the same way
+            checkpoint.discard()
         return Outcome(job.name, "failed", reason, time.time() - started)
 
 

@@ -73,7 +73,10 @@ class TrainingResult:
             generation) and mean score (ES: the best fitness) of every validation point.
         evals: every validation episode behind the curve (ES: the best individual's).
         nonfinite_replaced: lattices (DDQN) or individuals (ES) replaced for non-finite values.
-        wall_s: seconds the training took.
+        wall_s: seconds the training took (over every session of a resumed run).
+        resumed_from: where a resumed run went on from, oldest first: ``{"step": the checkpoint's
+            step, "cpu": the CPU model that ran up to it, "wall_s": training seconds up to it}``
+            (empty: never interrupted).
     """
 
     state: dict[str, Tensor]
@@ -83,3 +86,4 @@ class TrainingResult:
     evals: list[EvalRow] = field(default_factory=list)
     nonfinite_replaced: int = 0
     wall_s: float = 0.0
+    resumed_from: list[dict] = field(default_factory=list)

@@ -41,6 +41,36 @@ class ReplayMemory:
     def __len__(self) -> int:
         return self.n_early + self.n_main
 
+    _ARRAYS = ("obs", "next_obs", "action", "reward", "done", "discount")
+
+    def _used(self) -> int:
+        """Rows in use: the early memory's, then (once it is full) the main memory's."""
+        return self.early_size + self.n_main if self.n_main else self.n_early
+
+    def state_dict(self) -> dict:
+        """The rows in use of every array (lattices and outcomes included) and the counters."""
+        used = self._used()
+        arrays = {name: getattr(self, name)[:used].copy() for name in self._ARRAYS}
+        if self.lattice is not None:
+            arrays["lattice"] = self.lattice[:used].copy()
+        if self.outcomes is not None:
+            arrays["outcomes"] = [a[:used].copy() for a in self.outcomes]
+        return {"arrays": arrays, "n_early": self.n_early, "n_main": self.n_main, "n_added": self.n_added,
+                "main_cursor": self._main_cursor}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Load :meth:`state_dict`'s rows (numpy arrays or tensors) into a memory of the same sizes."""
+        self.n_early, self.n_main, self.n_added = state["n_early"], state["n_main"], state["n_added"]
+        self._main_cursor = state["main_cursor"]
+        used, arrays = self._used(), state["arrays"]
+        for name in self._ARRAYS:
+            getattr(self, name)[:used] = np.asarray(arrays[name])
+        if self.lattice is not None:
+            self.lattice[:used] = np.asarray(arrays["lattice"])
+        if self.outcomes is not None:
+            for stored, saved in zip(self.outcomes, arrays["outcomes"], strict=True):
+                stored[:used] = np.asarray(saved)
+
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, done: bool,
             lattice: np.ndarray | None = None, outcomes: tuple[np.ndarray, ...] | None = None,
             discount: float = 0.0) -> None:

@@ -7,6 +7,7 @@ The only module that touches ``results/`` (docs/design.md, result store). Layout
     <root>/scales/<scale>/runs/experiment=<e>/...             any other named scale
     <root>/cache/pretrain/<hash>/   weights.pt  metrics.parquet  info.json
     <root>/locks/                   one lock file per job (filelock)
+    <root>/checkpoints/             a DDQN job's state while it trains (ncactl.checkpoint), not committed
     <root>/mlflow.db                the MLflow mirror (rebuilt from the Parquet store, ncactl.mirror)
     <root>/mlartifacts/             its artifacts (copies of the run folders' files)
     <root>/mlflow.log               MLflow's own log lines
@@ -321,6 +322,12 @@ class Store:
     def run_dir(self, experiment: str, variant: str, seed: int) -> Path:
         return self.runs / f"experiment={experiment}" / f"variant={variant}" / f"seed={seed}"
 
+    def checkpoint_path(self, spec: RunSpec, seed: int, device: str) -> Path:
+        """Where a job's DDQN checkpoint lives while it trains (``<root>/checkpoints/``, not committed):
+        one file per scale, job and device, whichever run id it holds (:mod:`ncactl.checkpoint`)."""
+        name = f"{self.scale}.{spec.experiment}.{spec.variant}.{seed}.{device}.pt"
+        return self.root / "checkpoints" / name
+
     def manifest(self, folder: Path) -> dict | None:
         """The manifest of a run folder, or None when it is missing or unreadable."""
         try:
@@ -351,9 +358,11 @@ class Store:
     def commit_run(self, spec: RunSpec, seed: int, recorder: RunRecorder, *, status: str,
                    reason: str = "", started: float, model: bytes | None = None,
                    summary: dict | None = None, command: list[str] | None = None,
-                   machine: dict | None = None) -> Path:
+                   machine: dict | None = None, earlier_s: float = 0.0) -> Path:
         """Write a complete run folder atomically and return its path.
 
+        ``earlier_s``: seconds a resumed job trained in earlier sessions, up to its checkpoint
+        (``wall_s`` counts them; ``started`` is this session's start).
         ``machine``: where the numbers were computed (``ncactl.machine.machine_info``: CPU model,
         instruction sets, torch's CPU capability, threads, forced kernels).
         """
@@ -374,7 +383,7 @@ class Store:
             "git_commit": git_commit(), "code_version": CODE_VERSION,
             "versions": dict(package_versions()), "machine": machine or {},
             "command": command if command is not None else sys.argv,
-            "started": started, "finished": time.time(), "wall_s": time.time() - started,
+            "started": started, "finished": time.time(), "wall_s": time.time() - started + earlier_s,
             "status": status, "reason": reason, "summary": summary or {},
         }
         write_json(manifest, tmp / "manifest.json")

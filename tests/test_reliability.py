@@ -398,3 +398,36 @@ def test_stored_results_and_markdown_do_not_make_the_code_dirty(tmp_path):
     assert not git_commit.__wrapped__(tmp_path).endswith("-dirty")
     (tmp_path / "code.py").write_text("1")
     assert git_commit.__wrapped__(tmp_path).endswith("-dirty")
+
+
+def test_a_ddqn_job_stopped_mid_training_resumes_from_its_checkpoint_with_the_same_result(
+        slow_file: Path, tmp_path: Path) -> None:
+    """A killed job's rerun went back to step 1; now it goes on from its last checkpoint (saved
+    after every step here) and stores what an uninterrupted run stores."""
+    results = tmp_path / "results"
+    args = ("train", "table3", "--experiments", str(slow_file), "--variant", "implicit", "--seed", "0",
+            "--no-mlflow", "--quiet")
+    process = _start(*args, "--results", str(results), "--checkpoint-every", "0.001")
+    checkpoints = results / "checkpoints"
+    deadline = time.time() + 240
+    while not list(checkpoints.glob("*.pt")) and time.time() < deadline and process.poll() is None:
+        time.sleep(0.02)
+    os.kill(process.pid, signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    store = Store(results)
+    assert not store.run_folders() and len(list(checkpoints.glob("*.pt"))) == 1
+    resumed = run_ncactl(*args, "--results", str(results), "--checkpoint-every", "0.001")
+    assert resumed.returncode == 0, resumed.stderr
+    (folder,) = store.run_folders()
+    manifest = store.manifest(folder)
+    (resume,) = manifest["summary"]["resumed_from"]
+    assert 1 <= resume["step"] < 20 and manifest["wall_s"] > resume["wall_s"]
+    assert not list(checkpoints.glob("*.pt"))  # removed once the run is stored
+    plain = run_ncactl(*args, "--results", str(tmp_path / "plain"))
+    assert plain.returncode == 0, plain.stderr
+    (reference,) = Store(tmp_path / "plain").run_folders()
+    for name in ("metrics.parquet", "evals.parquet", "lattice.parquet"):
+        assert _frame_hash(folder / name) == _frame_hash(reference / name), name
+    assert (folder / "model.pt").read_bytes() == (reference / "model.pt").read_bytes()
+    assert "resumed_from" not in Store(tmp_path / "plain").manifest(reference)["summary"]

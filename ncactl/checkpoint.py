@@ -1,0 +1,115 @@
+"""Mid-run checkpoints of a DDQN training (ours; docs/reliability.md, "Checkpoints").
+
+A full-scale NCA seed takes over an hour on one core and a long-scale one several; a killed job
+(Ctrl-C, a closed session, a lost machine) used to lose all of it. Every ``every_s`` seconds the
+training loop writes everything it will read again to one file: both networks, the optimiser, the
+lattice pools, the environment pool, the replay memory, the pending n-step backups, every random
+generator, the curve, the best weights and the metrics logged so far. A rerun of the same job
+(same run id) loads it and goes on from the step after it, and ends with the bytes an
+uninterrupted run gives (tests/test_checkpoint.py). A file of another run id (the spec or the
+code changed) is ignored and overwritten.
+
+Only pools whose environment states can be saved are checkpointed (CartPole); LunarLander's Box2D
+world cannot be, so its jobs start over.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def tensors_of(value: Any) -> Any:
+    """``value`` with every numpy array inside (lists, tuples, dicts) as a tensor (for ``weights_only`` loads)."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(value.copy())
+    if isinstance(value, dict):
+        return {k: tensors_of(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(tensors_of(v) for v in value)
+    return value
+
+
+def arrays_of(value: Any) -> Any:
+    """The inverse of :func:`tensors_of`: every tensor inside as a numpy array."""
+    if isinstance(value, torch.Tensor):
+        return value.numpy()
+    if isinstance(value, dict):
+        return {k: arrays_of(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(arrays_of(v) for v in value)
+    return value
+
+
+def capture(parts: dict[str, Any]) -> dict[str, Any]:
+    """The state of every part: modules and optimisers by ``state_dict``, generators by their state,
+    anything else by its own ``state_dict`` (pools, memories)."""
+    states: dict[str, Any] = {}
+    for name, part in parts.items():
+        if isinstance(part, torch.Generator):
+            states[name] = part.get_state()
+        elif isinstance(part, np.random.Generator):
+            states[name] = part.bit_generator.state
+        else:
+            states[name] = part.state_dict()
+    return states
+
+
+def restore(parts: dict[str, Any], states: dict[str, Any]) -> None:
+    """Load what :func:`capture` took back into the same parts, in place."""
+    for name, part in parts.items():
+        state = states[name]
+        if isinstance(part, torch.Generator):
+            part.set_state(state)
+        elif isinstance(part, np.random.Generator):
+            part.bit_generator.state = state
+        else:
+            part.load_state_dict(state)
+
+
+@dataclass
+class Checkpoint:
+    """One job's checkpoint file.
+
+    Args:
+        path: where it lives (one file per job; see :meth:`ncactl.store.Store.checkpoint_path`).
+        key: the run id it belongs to; a file with another key is not loaded.
+        every_s: seconds between saves (0: after every step; the CLI's default is
+            :data:`ncactl.options.CHECKPOINT_EVERY_S`).
+    """
+
+    path: Path
+    key: str
+    every_s: float
+    _last: float = field(default_factory=time.monotonic, repr=False)
+
+    def due(self) -> bool:
+        return time.monotonic() - self._last >= self.every_s
+
+    def save(self, payload: dict[str, Any]) -> None:
+        """Write ``payload`` (tensors, numbers, strings, containers) atomically: a kill mid-write
+        leaves the previous checkpoint."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = self.path.with_name(f".{self.path.name}.tmp")
+        torch.save({"key": self.key, "payload": payload}, temporary)
+        os.replace(temporary, self.path)
+        self._last = time.monotonic()
+
+    def load(self) -> dict[str, Any] | None:
+        """The saved payload of this run id, or None (no file, another run's, or unreadable)."""
+        try:
+            saved = torch.load(self.path, weights_only=True)
+        except FileNotFoundError:
+            return None
+        except Exception:  # a torn or foreign file: the unpickler raises many kinds; start over
+            return None
+        return saved["payload"] if isinstance(saved, dict) and saved.get("key") == self.key else None
+
+    def discard(self) -> None:
+        self.path.unlink(missing_ok=True)

@@ -1,0 +1,135 @@
+"""Mid-run DDQN checkpoints: a run killed after a checkpoint and resumed ends with the bytes of an
+uninterrupted one (ncactl.checkpoint)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ncactl import records
+from ncactl.checkpoint import Checkpoint, arrays_of, tensors_of
+from ncactl.ddqn import train_ddqn
+from ncactl.envs import EnvPool
+from ncactl.machine import cpu_model
+from ncactl.nca import build_nca
+from ncactl.nstep import NStepAccumulator
+from ncactl.replay import ReplayMemory
+
+
+class Killed(Exception):
+    """Stands for the kill: raised from the log callback once the run reaches a step."""
+
+
+def killing_log(sink: list, at: int):
+    def log(step: int, values: dict[str, float]) -> None:
+        if step == at and records.TRAIN_TD_LOSS in values:
+            raise Killed
+        sink.append((step, dict(values)))
+    return log
+
+
+def assert_same_result(a: records.TrainingResult, b: records.TrainingResult) -> None:
+    assert a.curve_steps == b.curve_steps and a.curve_scores == b.curve_scores
+    assert a.evals == b.evals and a.nonfinite_replaced == b.nonfinite_replaced
+    for key in a.state:
+        assert torch.equal(a.state[key], b.state[key]), key
+        assert torch.equal(a.best_state[key], b.best_state[key]), key
+
+
+REGIMES = {
+    "acting": {},
+    "persistent": {"lattice_regime": "persistent", "next_lattice": "after"},
+    "persistent + n-step": {"lattice_regime": "persistent", "n_step": 3},
+    "pool": {"lattice_regime": "pool"},
+}
+
+
+@pytest.mark.parametrize("ddqn", list(REGIMES.values()), ids=list(REGIMES))
+def test_a_killed_and_resumed_run_gives_the_uninterrupted_bytes(make_spec, tmp_path, ddqn):
+    spec = make_spec({"ddqn": {"steps": 9, **ddqn}})
+    start = build_nca(spec, 0).snapshot()
+    uninterrupted: list = []
+    reference = train_ddqn(spec, 3, start, log=lambda s, v: uninterrupted.append((s, dict(v))))
+
+    checkpoint = Checkpoint(tmp_path / "run.pt", key="run-id", every_s=0.0)
+    with pytest.raises(Killed):
+        train_ddqn(spec, 3, start, log=killing_log([], at=6), checkpoint=checkpoint)
+    assert checkpoint.path.exists()
+    resumed_log: list = []
+    resumed = train_ddqn(spec, 3, start, log=lambda s, v: resumed_log.append((s, dict(v))),
+                         checkpoint=Checkpoint(checkpoint.path, key="run-id", every_s=0.0))
+    (resume,) = resumed.resumed_from
+    assert resume["step"] == 5 and resume["cpu"] == cpu_model()  # the kill came in step 6, before its checkpoint
+    assert 0 < resume["wall_s"] < resumed.wall_s
+    assert reference.resumed_from == []
+    assert_same_result(reference, resumed)
+    assert resumed_log == uninterrupted  # the records of steps 1-5 restored, then the rest
+
+
+def test_a_checkpoint_of_another_run_is_ignored(make_spec, tmp_path):
+    spec = make_spec()
+    start = build_nca(spec, 0).snapshot()
+    with pytest.raises(Killed):
+        train_ddqn(spec, 3, start, log=killing_log([], at=4), checkpoint=Checkpoint(tmp_path / "run.pt", "old-id", 0.0))
+    result = train_ddqn(spec, 3, start, checkpoint=Checkpoint(tmp_path / "run.pt", "new-id", 0.0))
+    assert result.resumed_from == []
+    assert_same_result(train_ddqn(spec, 3, start), result)
+
+
+def test_an_unreadable_checkpoint_is_ignored_and_a_finished_run_saves_none_at_its_end(make_spec, tmp_path):
+    spec = make_spec()
+    path = tmp_path / "run.pt"
+    path.write_bytes(b"half a file")
+    checkpoint = Checkpoint(path, "run-id", every_s=3600.0)  # never due: nothing written over it
+    assert checkpoint.load() is None
+    assert train_ddqn(spec, 3, build_nca(spec, 0).snapshot(), checkpoint=checkpoint).resumed_from == []
+    assert path.read_bytes() == b"half a file"
+    checkpoint.discard()
+    assert not path.exists()
+
+
+def test_lunarlander_pools_are_not_checkpointed(make_spec, tmp_path):
+    spec = make_spec({"env": {"id": "LunarLander-v3"}, "nca": {"height": 8, "width": 8},
+                      "ddqn": {"env_pool": 2, "steps": 3}})
+    checkpoint = Checkpoint(tmp_path / "run.pt", "run-id", every_s=0.0)
+    train_ddqn(spec, 0, build_nca(spec, 0).snapshot(), checkpoint=checkpoint)
+    assert not checkpoint.path.exists()
+    with pytest.raises(ValueError, match="cannot be saved"):
+        EnvPool("LunarLander-v3", 1, 10, np.random.default_rng(0)).state_dict()
+
+
+def test_memory_accumulator_and_env_pool_round_trip_through_tensors():
+    rng = np.random.default_rng(1)
+    memory = ReplayMemory(4, 3, 5, 0.25, lattice_shape=(2, 3, 3), n_actions=2)
+    pending = NStepAccumulator(3, 0.9, 2)
+    for i in range(11):  # early memory full, main ring wrapped
+        lattice = rng.normal(size=(2, 3, 3)).astype(np.float32)
+        outcomes = (rng.normal(size=(2, 4)).astype(np.float32), np.zeros(2, np.float32), np.ones(2, np.float32))
+        memory.add(rng.normal(size=4), i % 2, -1.0 * i, rng.normal(size=4), i % 3 == 0, lattice, outcomes, 0.5)
+        pending.push(i % 2, rng.normal(size=4).astype(np.float32), 1, 0.0, rng.normal(size=4), False, False,
+                     lattice, outcomes)
+    copy_memory = ReplayMemory(4, 3, 5, 0.25, lattice_shape=(2, 3, 3), n_actions=2)
+    copy_memory.load_state_dict(tensors_of(memory.state_dict()))
+    for name in ("obs", "next_obs", "action", "reward", "done", "discount", "lattice"):
+        assert np.array_equal(getattr(memory, name), getattr(copy_memory, name)), name
+    assert all(np.array_equal(a, b) for a, b in zip(memory.outcomes, copy_memory.outcomes, strict=True))
+    draw = np.random.default_rng(5)
+    assert np.array_equal(memory.sample_index(6, np.random.default_rng(5)), copy_memory.sample_index(6, draw))
+    copy_pending = NStepAccumulator(3, 0.9, 2)
+    copy_pending.load_state_dict(tensors_of(pending.state_dict()))
+    step = (np.ones(4, np.float32), 0, -1.0, np.ones(4), True, False)
+    for a, b in zip(pending.push(0, *step), copy_pending.push(0, *step), strict=True):
+        assert a.reward == b.reward and a.discount == b.discount and np.array_equal(a.obs, b.obs)
+        assert np.array_equal(a.lattice, b.lattice)
+
+    pool = EnvPool("CartPole-v1", 3, 20, np.random.default_rng(2))
+    for _ in range(30):
+        slot, _ = pool.sample()
+        pool.step(slot, slot % 2)
+    twin = EnvPool("CartPole-v1", 3, 20, np.random.default_rng(9))
+    twin.load_state_dict(arrays_of(tensors_of(pool.state_dict())))
+    for _ in range(30):
+        (slot, obs), (twin_slot, twin_obs) = pool.sample(), twin.sample()
+        assert slot == twin_slot and np.array_equal(obs, twin_obs)
+        assert pool.step(slot, 1)[0].tobytes() == twin.step(slot, 1)[0].tobytes()
