@@ -106,6 +106,9 @@ variants:
   implicit-tau0.01: {<<: *implicit, ddqn: {tau: 0.01}}
   implicit-pool: {<<: *implicit, ddqn: {lattice_regime: pool}}   # CODE_VERSION 0.2.0-0.3.0: the learning lattices written back too
   implicit-persistent: {<<: *implicit, ddqn: {lattice_regime: persistent, next_lattice: after}}
+  # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
+  # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
+  explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: {lattice_regime: persistent, next_lattice: after}}
   implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
   implicit-q-scale5: {<<: *implicit, nca: {q_scale: 5.0}}
   implicit-dueling: {<<: *implicit, nca: {q_readout: dueling}}   # value at q_scale, action gap at advantage_scale 5
@@ -167,10 +170,11 @@ experiments:
       es: *es_fitness              # the es variant's fitness
   sensitivity:
     table: "ours"
-    title: the loop's open settings one at a time around the defaults (DDQN, CartPole; mlp control and new + implicit)
+    title: the loop's open settings one at a time around the defaults (DDQN, CartPole; mlp control, new + implicit, new + explicit-target)
     variants: [mlp, mlp-reward-env, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
+               explicit-target-persistent,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
     baselines: [mlp, implicit]
