@@ -9,8 +9,9 @@ generator, the curve, the best weights and the metrics logged so far. A rerun of
 uninterrupted run gives (tests/test_checkpoint.py). A file of another run id (the spec or the
 code changed) is ignored and overwritten.
 
-Only pools whose environment states can be saved are checkpointed (CartPole); LunarLander's Box2D
-world cannot be, so its jobs start over.
+A CartPole pool saves its slots' states; a LunarLander pool, whose Box2D worlds cannot be copied,
+saves each slot's reset seed and actions and replays them on load (checked against the saved
+observations).
 """
 
 from __future__ import annotations

@@ -92,7 +92,7 @@ NoMirrorOpt = Annotated[bool, typer.Option("--no-mlflow", help="skip the MLflow 
 SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs stored as failed as done (default: retry them)")]
 DeviceOpt = Annotated[Device, typer.Option("--device", help="where training runs: cpu, or cuda where a GPU is present (not part of a run's identity)")]
 CheckpointOpt = Annotated[float, typer.Option("--checkpoint-every", min=0.0, metavar="SECONDS",
-                                              help="save a DDQN job's state this often (CartPole): a killed job's rerun resumes there "
+                                              help="save a DDQN job's state this often: a killed job's rerun resumes there "
                                                    "with the same result; 0 turns it off")]
 
 

@@ -270,9 +270,8 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     """Train a pre-trained NCA (or the mlp control) with Double DQN; return its weights and validation curve.
 
     The networks, lattices and learning batches live on ``device``; every random draw is made on
-    the CPU, and the returned weights are on the CPU. With ``checkpoint`` (settable environment
-    pools only) the loop saves its whole state when the checkpoint is due and, if the file holds
-    this run's state, resumes from it: the same result as without the interruption
+    the CPU, and the returned weights are on the CPU. With ``checkpoint`` the loop saves its whole
+    state when the checkpoint is due and, if the file holds this run's state, resumes from it: the same result as without the interruption
     (:mod:`ncactl.checkpoint`); ``log`` then receives the restored records first.
 
     Returns:
@@ -336,7 +335,6 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                 "eval": eval_rng, "fire": fire, "lattice_gen": lattice_gen}
     if persistent:
         stateful["slot_lattices"] = slot_lattices
-    checkpoint = checkpoint if envs.settable else None
     saved = checkpoint.load() if checkpoint is not None else None
     first = 1
     if saved is not None:

@@ -140,6 +140,8 @@ class EnvPool:
             self._elapsed = np.zeros(size, dtype=np.int64)
         else:
             self._envs = [make_env(env_id, max_steps) for _ in range(size)]
+            # each live slot's episode so far, (reset seed, actions): what replays it (state_dict)
+            self._episodes: list[tuple[int, list[int]]] = [(0, []) for _ in range(size)]
         for slot in range(size):
             self._reset(slot)
 
@@ -163,6 +165,7 @@ class EnvPool:
             obs2, reward, terminated, truncated = self._step_settable(slot, int(action))
         else:
             obs2, reward, terminated, truncated, _ = self._envs[slot].step(int(action))
+            self._episodes[slot][1].append(int(action))
         obs2 = np.asarray(obs2, dtype=np.float32)
         if terminated or truncated:
             self._reset(slot)
@@ -184,18 +187,29 @@ class EnvPool:
         return np.asarray(obs2, dtype=np.float32), float(reward), bool(terminated)
 
     def state_dict(self) -> dict:
-        """Every slot's state, step count and observation, and the slot / reset generator's state
-        (settable pools only: a live env's state cannot be saved)."""
-        if not self.settable:
-            raise ValueError(f"the state of a {self.env_id} pool cannot be saved (settable pools only)")
-        return {"obs": self._obs.copy(), "states": self._states.copy(), "elapsed": self._elapsed.copy(),
-                "rng": self._rng.bit_generator.state}
+        """What restores the pool: every slot's observation and the slot / reset generator's state;
+        a settable pool's states and step counts, a live pool's episodes so far (reset seed and
+        actions: a live env's state, such as a Box2D world, cannot be copied, but it can be replayed)."""
+        state = {"obs": self._obs.copy(), "rng": self._rng.bit_generator.state}
+        if self.settable:
+            return {**state, "states": self._states.copy(), "elapsed": self._elapsed.copy()}
+        return {**state, "episodes": [(seed, list(actions)) for seed, actions in self._episodes]}
 
     def load_state_dict(self, state: dict) -> None:
-        """Load :meth:`state_dict`'s arrays (numpy or tensors) and generator state."""
-        self._obs[:], self._states[:] = np.asarray(state["obs"]), np.asarray(state["states"])
-        self._elapsed[:] = np.asarray(state["elapsed"])
+        """Load :meth:`state_dict` (arrays numpy or tensors). A live pool replays each slot's episode
+        and checks that it reaches the saved observation bit for bit (ValueError otherwise)."""
+        self._obs[:] = np.asarray(state["obs"])
         self._rng.bit_generator.state = state["rng"]
+        if self.settable:
+            self._states[:], self._elapsed[:] = np.asarray(state["states"]), np.asarray(state["elapsed"])
+            return
+        for slot, (seed, actions) in enumerate(state["episodes"]):
+            obs, _ = self._envs[slot].reset(seed=int(seed))
+            for action in actions:
+                obs, *_ = self._envs[slot].step(int(action))
+            if np.asarray(obs, dtype=np.float32).tobytes() != self._obs[slot].tobytes():
+                raise ValueError(f"replaying slot {slot} of the {self.env_id} pool did not reach its saved state")
+            self._episodes[slot] = (int(seed), [int(a) for a in actions])
 
     def _step_settable(self, slot: int, action: int) -> tuple[np.ndarray, float, bool, bool]:
         core = self._env.unwrapped
@@ -215,6 +229,7 @@ class EnvPool:
             self._elapsed[slot] = 0
         else:
             obs, _ = self._envs[slot].reset(seed=seed)
+            self._episodes[slot] = (seed, [])
         self._obs[slot] = obs
 
     def close(self) -> None:

@@ -89,14 +89,35 @@ def test_an_unreadable_checkpoint_is_ignored_and_a_finished_run_saves_none_at_it
     assert not path.exists()
 
 
-def test_lunarlander_pools_are_not_checkpointed(make_spec, tmp_path):
-    spec = make_spec({"env": {"id": "LunarLander-v3"}, "nca": {"height": 8, "width": 8},
-                      "ddqn": {"env_pool": 2, "steps": 3}})
-    checkpoint = Checkpoint(tmp_path / "run.pt", "run-id", every_s=0.0)
-    train_ddqn(spec, 0, build_nca(spec, 0).snapshot(), checkpoint=checkpoint)
-    assert not checkpoint.path.exists()
-    with pytest.raises(ValueError, match="cannot be saved"):
-        EnvPool("LunarLander-v3", 1, 10, np.random.default_rng(0)).state_dict()
+def test_a_lunarlander_run_resumes_by_replaying_its_episodes(make_spec, tmp_path):
+    spec = make_spec({"env": {"id": "LunarLander-v3", "max_steps": 60}, "nca": {"height": 8, "width": 8},
+                      "ddqn": {"env_pool": 2, "steps": 7}})
+    start = build_nca(spec, 0).snapshot()
+    reference = train_ddqn(spec, 0, start)
+    with pytest.raises(Killed):
+        train_ddqn(spec, 0, start, log=killing_log([], at=5), checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
+    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
+    assert [r["step"] for r in resumed.resumed_from] == [4]
+    assert_same_result(reference, resumed)
+
+
+def test_a_live_env_pool_replays_its_episodes_and_refuses_a_state_it_cannot_reach():
+    pool = EnvPool("LunarLander-v3", 2, 200, np.random.default_rng(2))
+    actions = np.random.default_rng(3)
+    for _ in range(80):
+        slot, _ = pool.sample()
+        pool.step(slot, int(actions.integers(4)))
+    state = tensors_of(pool.state_dict())
+    twin = EnvPool("LunarLander-v3", 2, 200, np.random.default_rng(7))
+    twin.load_state_dict(state)
+    for _ in range(40):
+        (slot, obs), (twin_slot, twin_obs) = pool.sample(), twin.sample()
+        assert slot == twin_slot and obs.tobytes() == twin_obs.tobytes()
+        action = int(actions.integers(4))
+        assert pool.step(slot, action)[0].tobytes() == twin.step(slot, action)[0].tobytes()
+    state["obs"][0, 0] += 1.0
+    with pytest.raises(ValueError, match="did not reach its saved state"):
+        EnvPool("LunarLander-v3", 2, 200, np.random.default_rng(7)).load_state_dict(state)
 
 
 def test_memory_accumulator_and_env_pool_round_trip_through_tensors():
