@@ -16,8 +16,10 @@ observations).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,6 +76,11 @@ def restore(parts: dict[str, Any], states: dict[str, Any]) -> None:
             part.load_state_dict(state)
 
 
+class CheckpointMismatch(RuntimeError):
+    """A checkpoint of this run id whose state cannot be restored (a replayed episode did not reach
+    its saved observation): the job fails and its checkpoint is deleted, so the rerun starts over."""
+
+
 @dataclass
 class Checkpoint:
     """One job's checkpoint file.
@@ -81,13 +88,16 @@ class Checkpoint:
     Args:
         path: where it lives (one file per job; see :meth:`ncactl.store.Store.checkpoint_path`).
         key: the run id it belongs to; a file with another key is not loaded.
-        every_s: seconds between saves (0: after every step; the CLI's default is
-            :data:`ncactl.options.CHECKPOINT_EVERY_S`).
+        every_s: seconds between saves (0: after every step; ``math.inf``: load, never save; the
+            CLI's default is :data:`ncactl.options.CHECKPOINT_EVERY_S`).
+        facts: strings saved with each checkpoint and listed in the resumed run's ``resumed_from``
+            (the protocol's: the git commit that computed the steps before it).
     """
 
     path: Path
     key: str
     every_s: float
+    facts: dict[str, str] = field(default_factory=dict)
     _last: float = field(default_factory=time.monotonic, repr=False)
 
     def due(self) -> bool:
@@ -95,20 +105,28 @@ class Checkpoint:
 
     def save(self, payload: dict[str, Any]) -> None:
         """Write ``payload`` (tensors, numbers, strings, containers) atomically: a kill mid-write
-        leaves the previous checkpoint."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = self.path.with_name(f".{self.path.name}.tmp")
-        torch.save({"key": self.key, "payload": payload}, temporary)
-        os.replace(temporary, self.path)
+        leaves the previous checkpoint. A write that fails (a full disk) warns and the training
+        goes on: a checkpoint saves time, the run does not depend on it."""
         self._last = time.monotonic()
+        temporary = self.path.with_name(f".{self.path.name}.tmp")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"key": self.key, "payload": payload}, temporary)
+            os.replace(temporary, self.path)
+        except OSError as error:
+            warnings.warn(f"checkpoint not saved ({error}); the training goes on", RuntimeWarning, stacklevel=2)
+            with contextlib.suppress(OSError):
+                temporary.unlink(missing_ok=True)
 
     def load(self) -> dict[str, Any] | None:
-        """The saved payload of this run id, or None (no file, another run's, or unreadable)."""
+        """The saved payload of this run id, or None (no file, another run's, or unreadable: warned)."""
         try:
             saved = torch.load(self.path, weights_only=True)
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):
             return None
-        except Exception:  # a torn or foreign file: the unpickler raises many kinds; start over
+        except Exception as error:  # a torn or foreign file: the unpickler raises many kinds; start over
+            warnings.warn(f"checkpoint {self.path} unreadable ({type(error).__name__}: {error}); starting over",
+                          RuntimeWarning, stacklevel=2)
             return None
         return saved["payload"] if isinstance(saved, dict) and saved.get("key") == self.key else None
 

@@ -93,7 +93,7 @@ SkipFailedOpt = Annotated[bool, typer.Option("--skip-failed", help="count jobs s
 DeviceOpt = Annotated[Device, typer.Option("--device", help="where training runs: cpu, or cuda where a GPU is present (not part of a run's identity)")]
 CheckpointOpt = Annotated[float, typer.Option("--checkpoint-every", min=0.0, metavar="SECONDS",
                                               help="save a DDQN job's state this often: a killed job's rerun resumes there "
-                                                   "with the same result; 0 turns it off")]
+                                                   "with the same result; 0 saves none (an existing one is still resumed)")]
 
 
 def mirror(store: Store, uri: str | None, quiet: bool = False, only_scale: bool = False) -> int:

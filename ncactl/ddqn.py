@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ncactl import records
-from ncactl.checkpoint import Checkpoint, capture, restore, tensors_of
+from ncactl.checkpoint import Checkpoint, CheckpointMismatch, capture, restore, tensors_of
 from ncactl.env_facts import CARTPOLE_X_LIMIT
 from ncactl.envs import EnvPool, scale_observation
 from ncactl.evaluate import run_episodes
@@ -263,6 +263,29 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
     return float(td_loss.detach()), float(q_taken.detach().mean())
 
 
+def resume(saved: dict, stateful: dict, result: TrainingResult,
+           policy: NCA) -> tuple[int, float, list[tuple[int, dict[str, float]]]]:
+    """Load a checkpoint's payload into the loop's parts and ``result``.
+
+    Returns:
+        (the first step still to run, the best validation score so far, the records logged so far).
+    Raises:
+        CheckpointMismatch: the saved state cannot be restored (a replayed episode went elsewhere).
+    """
+    try:
+        restore(stateful, saved["parts"])
+    except ValueError as error:
+        raise CheckpointMismatch(f"the checkpoint cannot be resumed: {error}") from error
+    result.curve_steps, result.curve_scores = saved["curve_steps"], saved["curve_scores"]
+    result.evals = [EvalRow(*row) for row in saved["evals"]]
+    # keyed by the policy's own name strings, as an uninterrupted run's are: pickle then writes
+    # each name once for both weight dicts of model.pt, and the file has the same bytes
+    result.best_state = {name: saved["best_state"][name] for name in policy.params}
+    result.resumed_from = [*saved["resumed_from"],
+                           {"step": saved["step"], "cpu": saved["cpu"], "wall_s": saved["wall_s"], **saved["facts"]}]
+    return saved["step"] + 1, saved["best"], saved["logged"]
+
+
 def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                log: records.Log = records.no_log,
                progress: records.Progress = records.no_progress, device: str = "cpu",
@@ -338,13 +361,7 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     saved = checkpoint.load() if checkpoint is not None else None
     first = 1
     if saved is not None:
-        restore(stateful, saved["parts"])
-        first, best, logged = saved["step"] + 1, saved["best"], saved["logged"]
-        result.curve_steps, result.curve_scores = saved["curve_steps"], saved["curve_scores"]
-        result.evals = [EvalRow(*row) for row in saved["evals"]]
-        result.best_state = saved["best_state"]
-        result.resumed_from = [*saved["resumed_from"],
-                                                      {"step": saved["step"], "cpu": saved["cpu"], "wall_s": saved["wall_s"]}]
+        first, best, logged = resume(saved, stateful, result, policy)
         started -= saved["wall_s"]
         for logged_step, values in logged:
             log(logged_step, values)
@@ -381,7 +398,8 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                 "step": step, "parts": capture(stateful), "best": best, "logged": logged,
                 "curve_steps": result.curve_steps, "curve_scores": result.curve_scores,
                 "evals": [tuple(row) for row in result.evals], "best_state": result.best_state,
-                "resumed_from": result.resumed_from, "cpu": cpu_model(), "wall_s": time.time() - started}))
+                "resumed_from": result.resumed_from, "cpu": cpu_model(), "facts": checkpoint.facts,
+                "wall_s": time.time() - started}))
     result.nonfinite_replaced = lattices.nonfinite_replaced + (slot_lattices.nonfinite_replaced if persistent else 0)
     values = {records.TRAIN_NONFINITE: float(result.nonfinite_replaced)}
     log(d.steps, values)

@@ -65,7 +65,7 @@ class ProtocolOptions:
     """Join this Ray cluster (None: a local one)."""
     device: Device = Device.cpu
     checkpoint_every: float = CHECKPOINT_EVERY_S
-    """Seconds between a DDQN job's checkpoints (0: none; :mod:`ncactl.checkpoint`)."""
+    """Seconds between a DDQN job's checkpoints (0: none saved; :mod:`ncactl.checkpoint`)."""
     force: bool = False
     """Rerun jobs that are already done."""
     skip_failed: bool = False

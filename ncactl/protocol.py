@@ -15,6 +15,7 @@ are abandoned without a trace, and :class:`~ncactl.interrupts.Interrupted` says 
 from __future__ import annotations
 
 import io
+import math
 import multiprocessing
 import time
 import traceback
@@ -28,7 +29,7 @@ import pandas as pd
 import torch
 
 from ncactl import interrupts, pretrain_success, records
-from ncactl.checkpoint import Checkpoint
+from ncactl.checkpoint import Checkpoint, CheckpointMismatch
 from ncactl.ddqn import train_ddqn
 from ncactl.es import train_es
 from ncactl.evaluate import curve_metrics, run_episodes
@@ -38,7 +39,16 @@ from ncactl.options import CHECKPOINT_EVERY_S, Device, ProtocolOptions
 from ncactl.pretrain import pretrain
 from ncactl.seeding import attempt_seed, episode_seeds, numpy_rng
 from ncactl.specs import Experiments, RunSpec, load_experiments
-from ncactl.store import FULL_SCALE, RunRecorder, Store, pretrain_key, run_id, scale_suffix, training_key
+from ncactl.store import (
+    FULL_SCALE,
+    RunRecorder,
+    Store,
+    git_commit,
+    pretrain_key,
+    run_id,
+    scale_suffix,
+    training_key,
+)
 
 
 @dataclass(frozen=True)
@@ -46,7 +56,7 @@ class Job:
     """One (experiment, variant, seed). ``cache_only``: pre-train into the cache and commit no run
     folder (``ncactl pretrain`` of a train experiment, whose run folder belongs to ``ncactl train``).
     ``device``: where its tensors live (``cpu`` or ``cuda``); not part of the run's identity.
-    ``checkpoint_every``: seconds between a DDQN training's checkpoints (0: none)."""
+    ``checkpoint_every``: seconds between a DDQN training's checkpoints (0: none saved)."""
     spec: RunSpec
     seed: int
     scale: str = FULL_SCALE
@@ -275,11 +285,14 @@ def final_lattice(spec: RunSpec, seed: int, state: dict) -> pd.DataFrame:
 
 
 def job_checkpoint(job: Job, store: Store) -> Checkpoint | None:
-    """The checkpoint of a DDQN job (one file per job and device; None when turned off or not DDQN)."""
-    if job.spec.stage != "train" or job.spec.control != "ddqn" or not job.checkpoint_every:
+    """The checkpoint of a DDQN job (one file per job and device; None for other jobs). With
+    ``checkpoint_every`` 0 it saves nothing, but a checkpoint left by an earlier run is still
+    resumed and deleted with the others."""
+    if job.spec.stage != "train" or job.spec.control != "ddqn":
         return None
     return Checkpoint(store.checkpoint_path(job.spec, job.seed, job.device),
-                      key=f"{run_id(job.spec, job.seed)}/{job.device}", every_s=job.checkpoint_every)
+                      key=f"{run_id(job.spec, job.seed)}/{job.device}",
+                      every_s=job.checkpoint_every or math.inf, facts={"commit": git_commit()})
 
 
 def execute(job: Job, store: Store, progress: records.Progress = records.no_progress) -> Outcome:
@@ -319,8 +332,8 @@ def execute(job: Job, store: Store, progress: records.Progress = records.no_prog
         info = error.info if isinstance(error, PretrainingFailed) else {}
         store.commit_run(spec, job.seed, recorder, status="failed", reason=reason, started=started,
                          summary={"traceback": detail, **run_summary(spec, [], [], info)}, machine=machine_info())
-        if checkpoint is not None:  # a failure is deterministic: resuming would fail the same way
-            checkpoint.discard()
+        if checkpoint is not None and isinstance(error, records.TrainingDiverged | CheckpointMismatch):
+            checkpoint.discard()  # deterministic, or unusable: the rerun starts over; other failures resume
         return Outcome(job.name, "failed", reason, time.time() - started)
 
 

@@ -3,18 +3,26 @@ uninterrupted one (ncactl.checkpoint)."""
 
 from __future__ import annotations
 
+import io
+import warnings
+
 import numpy as np
 import pytest
 import torch
+import yaml
 
-from ncactl import records
-from ncactl.checkpoint import Checkpoint, arrays_of, tensors_of
+from ncactl import protocol, records
+from ncactl.checkpoint import Checkpoint, CheckpointMismatch, arrays_of, tensors_of
 from ncactl.ddqn import train_ddqn
 from ncactl.envs import EnvPool
 from ncactl.machine import cpu_model
 from ncactl.nca import build_nca
 from ncactl.nstep import NStepAccumulator
+from ncactl.protocol import expand, job_checkpoint
 from ncactl.replay import ReplayMemory
+from ncactl.specs import load_experiments
+from ncactl.store import Store
+from tests.test_protocol import TINY_FILE
 
 
 class Killed(Exception):
@@ -29,12 +37,20 @@ def killing_log(sink: list, at: int):
     return log
 
 
+def model_bytes(result: records.TrainingResult) -> bytes:
+    """The two weight dicts serialised together, as model.pt holds them."""
+    buffer = io.BytesIO()
+    torch.save({"state": result.state, "best_state": result.best_state}, buffer)
+    return buffer.getvalue()
+
+
 def assert_same_result(a: records.TrainingResult, b: records.TrainingResult) -> None:
     assert a.curve_steps == b.curve_steps and a.curve_scores == b.curve_scores
     assert a.evals == b.evals and a.nonfinite_replaced == b.nonfinite_replaced
     for key in a.state:
         assert torch.equal(a.state[key], b.state[key]), key
         assert torch.equal(a.best_state[key], b.best_state[key]), key
+    assert model_bytes(a) == model_bytes(b)
 
 
 REGIMES = {
@@ -67,6 +83,41 @@ def test_a_killed_and_resumed_run_gives_the_uninterrupted_bytes(make_spec, tmp_p
     assert resumed_log == uninterrupted  # the records of steps 1-5 restored, then the rest
 
 
+def test_best_weights_from_before_the_checkpoint_serialise_to_the_same_bytes(make_spec, tmp_path):
+    """pickle writes a dict key once per string object: the restored best weights must reuse the
+    policy's own names, or model.pt grows by a copy of every name."""
+    spec = make_spec({"ddqn": {"steps": 12, "validate_every": 2}})
+    start = build_nca(spec, 0).snapshot()
+    reference = train_ddqn(spec, 0, start)
+    best_step = reference.curve_steps[int(np.argmax(reference.curve_scores))]
+    assert best_step < 11  # the precondition: the best point is restored, not recomputed
+    with pytest.raises(Killed):
+        train_ddqn(spec, 0, start, log=killing_log([], at=12), checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
+    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
+    assert resumed.resumed_from[0]["step"] == 11
+    assert_same_result(reference, resumed)
+
+
+def test_a_checkpoint_that_cannot_be_written_warns_and_the_training_goes_on(make_spec, tmp_path):
+    spec = make_spec()
+    start = build_nca(spec, 0).snapshot()
+    (tmp_path / "file").write_text("a file where the checkpoint folder should be")
+    checkpoint = Checkpoint(tmp_path / "file" / "run.pt", "id", 0.0)
+    with pytest.warns(RuntimeWarning, match="checkpoint not saved"):
+        result = train_ddqn(spec, 0, start, checkpoint=checkpoint)
+    assert_same_result(train_ddqn(spec, 0, start), result)
+
+
+def test_the_checkpoint_keeps_its_facts_for_the_resumed_runs_record(make_spec, tmp_path):
+    spec = make_spec()
+    start = build_nca(spec, 0).snapshot()
+    with pytest.raises(Killed):
+        train_ddqn(spec, 0, start, log=killing_log([], at=4),
+                   checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0, facts={"commit": "abc"}))
+    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0, facts={"commit": "def"}))
+    assert [(r["step"], r["commit"]) for r in resumed.resumed_from] == [(3, "abc")]
+
+
 def test_a_checkpoint_of_another_run_is_ignored(make_spec, tmp_path):
     spec = make_spec()
     start = build_nca(spec, 0).snapshot()
@@ -82,8 +133,11 @@ def test_an_unreadable_checkpoint_is_ignored_and_a_finished_run_saves_none_at_it
     path = tmp_path / "run.pt"
     path.write_bytes(b"half a file")
     checkpoint = Checkpoint(path, "run-id", every_s=3600.0)  # never due: nothing written over it
-    assert checkpoint.load() is None
-    assert train_ddqn(spec, 3, build_nca(spec, 0).snapshot(), checkpoint=checkpoint).resumed_from == []
+    with pytest.warns(RuntimeWarning, match="unreadable"):
+        assert checkpoint.load() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert train_ddqn(spec, 3, build_nca(spec, 0).snapshot(), checkpoint=checkpoint).resumed_from == []
     assert path.read_bytes() == b"half a file"
     checkpoint.discard()
     assert not path.exists()
@@ -154,3 +208,28 @@ def test_memory_accumulator_and_env_pool_round_trip_through_tensors():
         (slot, obs), (twin_slot, twin_obs) = pool.sample(), twin.sample()
         assert slot == twin_slot and np.array_equal(obs, twin_obs)
         assert pool.step(slot, 1)[0].tobytes() == twin.step(slot, 1)[0].tobytes()
+
+
+@pytest.mark.parametrize(("error", "kept"), [(OSError("disk full"), True), (records.TrainingDiverged("nan"), False),
+                                             (CheckpointMismatch("replay"), False)])
+def test_a_failed_job_keeps_its_checkpoint_unless_the_failure_would_repeat(tmp_path, monkeypatch, error, kept):
+    experiments = load_experiments_from(tmp_path)
+    (job,) = expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"])
+    store = Store(tmp_path / "results")
+    store.ensure_writable()
+    checkpoint = job_checkpoint(job, store)
+    checkpoint.path.parent.mkdir(parents=True)
+    checkpoint.path.write_bytes(b"an earlier session's state")
+
+    def failing(*args, **kwargs):
+        raise error
+    monkeypatch.setattr(protocol, "train_ddqn", failing)
+    outcome = protocol.execute(job, store)
+    assert outcome.status == "failed"
+    assert checkpoint.path.exists() == kept
+
+
+def load_experiments_from(folder):
+    path = folder / "experiments.yaml"
+    path.write_text(yaml.safe_dump(TINY_FILE))
+    return load_experiments(path)
