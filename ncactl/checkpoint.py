@@ -76,6 +76,10 @@ def restore(parts: dict[str, Any], states: dict[str, Any]) -> None:
             part.load_state_dict(state)
 
 
+FORMAT = 2
+"""The payload's layout; a file of another format (older ncactl) is ignored with a warning."""
+
+
 class CheckpointMismatch(RuntimeError):
     """A checkpoint of this run id whose state cannot be restored (a replayed episode did not reach
     its saved observation): the job fails and its checkpoint is deleted, so the rerun starts over."""
@@ -111,7 +115,7 @@ class Checkpoint:
         temporary = self.path.with_name(f".{self.path.name}.tmp")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            torch.save({"key": self.key, "payload": payload}, temporary)
+            torch.save({"key": self.key, "format": FORMAT, "payload": payload}, temporary)
             os.replace(temporary, self.path)
         except OSError as error:
             warnings.warn(f"checkpoint not saved ({error}); the training goes on", RuntimeWarning, stacklevel=2)
@@ -128,7 +132,13 @@ class Checkpoint:
             warnings.warn(f"checkpoint {self.path} unreadable ({type(error).__name__}: {error}); starting over",
                           RuntimeWarning, stacklevel=2)
             return None
-        return saved["payload"] if isinstance(saved, dict) and saved.get("key") == self.key else None
+        if not isinstance(saved, dict) or saved.get("key") != self.key:
+            return None
+        if saved.get("format") != FORMAT:
+            warnings.warn(f"checkpoint {self.path} has another format ({saved.get('format')}, this ncactl writes "
+                          f"{FORMAT}); starting over", RuntimeWarning, stacklevel=2)
+            return None
+        return saved["payload"]
 
     def discard(self) -> None:
         self.path.unlink(missing_ok=True)

@@ -118,6 +118,15 @@ def test_the_checkpoint_keeps_its_facts_for_the_resumed_runs_record(make_spec, t
     assert [(r["step"], r["commit"]) for r in resumed.resumed_from] == [(3, "abc")]
 
 
+def test_a_checkpoint_of_another_format_is_ignored_with_a_warning(tmp_path):
+    checkpoint = Checkpoint(tmp_path / "run.pt", "id", 0.0)
+    torch.save({"key": "id", "payload": {"step": 3}}, checkpoint.path)  # the first format had no field
+    with pytest.warns(RuntimeWarning, match="another format"):
+        assert checkpoint.load() is None
+    checkpoint.save({"step": 3})
+    assert checkpoint.load() == {"step": 3}
+
+
 def test_a_checkpoint_of_another_run_is_ignored(make_spec, tmp_path):
     spec = make_spec()
     start = build_nca(spec, 0).snapshot()
