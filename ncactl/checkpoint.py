@@ -16,13 +16,11 @@ observations).
 
 from __future__ import annotations
 
-import contextlib
-import os
+import io
 import time
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -85,12 +83,20 @@ class CheckpointMismatch(RuntimeError):
     its saved observation): the job fails and its checkpoint is deleted, so the rerun starts over."""
 
 
+class CheckpointFile(Protocol):
+    """Where a checkpoint's bytes live (:class:`ncactl.store.CheckpointFile`: the store owns results/)."""
+
+    def read(self) -> bytes | None: ...
+    def write(self, data: bytes) -> None: ...
+    def remove(self) -> None: ...
+
+
 @dataclass
 class Checkpoint:
-    """One job's checkpoint file.
+    """One job's checkpoint.
 
     Args:
-        path: where it lives (one file per job; see :meth:`ncactl.store.Store.checkpoint_path`).
+        file: where its bytes live (see :meth:`ncactl.store.Store.checkpoint_file`).
         key: the run id it belongs to; a file with another key is not loaded.
         every_s: seconds between saves (0: after every step; ``math.inf``: load, never save; the
             CLI's default is :data:`ncactl.options.CHECKPOINT_EVERY_S`).
@@ -98,7 +104,7 @@ class Checkpoint:
             (the protocol's: the git commit that computed the steps before it).
     """
 
-    path: Path
+    file: CheckpointFile
     key: str
     every_s: float
     facts: dict[str, str] = field(default_factory=dict)
@@ -108,37 +114,35 @@ class Checkpoint:
         return time.monotonic() - self._last >= self.every_s
 
     def save(self, payload: dict[str, Any]) -> None:
-        """Write ``payload`` (tensors, numbers, strings, containers) atomically: a kill mid-write
-        leaves the previous checkpoint. A write that fails (a full disk) warns and the training
-        goes on: a checkpoint saves time, the run does not depend on it."""
+        """Write ``payload`` (tensors, numbers, strings, containers) whole: a kill mid-write leaves the
+        previous checkpoint. A write that fails (a full disk) warns and the training goes on: a
+        checkpoint saves time, the run does not depend on it."""
         self._last = time.monotonic()
-        temporary = self.path.with_name(f".{self.path.name}.tmp")
+        buffer = io.BytesIO()
+        torch.save({"key": self.key, "format": FORMAT, "payload": payload}, buffer)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            torch.save({"key": self.key, "format": FORMAT, "payload": payload}, temporary)
-            os.replace(temporary, self.path)
+            self.file.write(buffer.getvalue())
         except OSError as error:
             warnings.warn(f"checkpoint not saved ({error}); the training goes on", RuntimeWarning, stacklevel=2)
-            with contextlib.suppress(OSError):
-                temporary.unlink(missing_ok=True)
 
     def load(self) -> dict[str, Any] | None:
         """The saved payload of this run id, or None (no file, another run's, or unreadable: warned)."""
-        try:
-            saved = torch.load(self.path, weights_only=True)
-        except (FileNotFoundError, NotADirectoryError):
+        data = self.file.read()
+        if data is None:
             return None
+        try:
+            saved = torch.load(io.BytesIO(data), weights_only=True)
         except Exception as error:  # a torn or foreign file: the unpickler raises many kinds; start over
-            warnings.warn(f"checkpoint {self.path} unreadable ({type(error).__name__}: {error}); starting over",
+            warnings.warn(f"checkpoint unreadable ({type(error).__name__}: {error}); starting over",
                           RuntimeWarning, stacklevel=2)
             return None
         if not isinstance(saved, dict) or saved.get("key") != self.key:
             return None
         if saved.get("format") != FORMAT:
-            warnings.warn(f"checkpoint {self.path} has another format ({saved.get('format')}, this ncactl writes "
-                          f"{FORMAT}); starting over", RuntimeWarning, stacklevel=2)
+            warnings.warn(f"checkpoint of another format ({saved.get('format')}, this ncactl writes {FORMAT}); "
+                          "starting over", RuntimeWarning, stacklevel=2)
             return None
         return saved["payload"]
 
     def discard(self) -> None:
-        self.path.unlink(missing_ok=True)
+        self.file.remove()

@@ -290,7 +290,7 @@ def job_checkpoint(job: Job, store: Store) -> Checkpoint | None:
     resumed and deleted with the others."""
     if job.spec.stage != "train" or job.spec.control != "ddqn":
         return None
-    return Checkpoint(store.checkpoint_path(job.spec, job.seed, job.device),
+    return Checkpoint(store.checkpoint_file(job.spec, job.seed, job.device),
                       key=f"{run_id(job.spec, job.seed)}/{job.device}",
                       every_s=job.checkpoint_every or math.inf, facts={"commit": git_commit()})
 

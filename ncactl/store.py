@@ -296,6 +296,36 @@ def scale_suffix(scale: str) -> str:
     return "" if scale == FULL_SCALE else f"@{scale}"
 
 
+class CheckpointFile:
+    """The bytes of one job's checkpoint (:mod:`ncactl.checkpoint` serialises them): written whole or
+    not at all (a temporary, then a rename), read, removed."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def read(self) -> bytes | None:
+        """The file's bytes, or None when there is none."""
+        try:
+            return self.path.read_bytes()
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+
+    def write(self, data: bytes) -> None:
+        """Replace the file by ``data`` atomically; OSError when it cannot be written."""
+        temporary = self.path.with_name(f".{self.path.name}.tmp")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            temporary.write_bytes(data)
+            os.replace(temporary, self.path)
+        except OSError:
+            with contextlib.suppress(OSError):
+                temporary.unlink(missing_ok=True)
+            raise
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
 class Store:
     """A results directory, seen at one scale: each scale has its own run tree, so a run at one
     scale never replaces a run at another; the pre-training cache (content-hashed) is shared."""
@@ -322,11 +352,11 @@ class Store:
     def run_dir(self, experiment: str, variant: str, seed: int) -> Path:
         return self.runs / f"experiment={experiment}" / f"variant={variant}" / f"seed={seed}"
 
-    def checkpoint_path(self, spec: RunSpec, seed: int, device: str) -> Path:
-        """Where a job's DDQN checkpoint lives while it trains (``<root>/checkpoints/``, not committed):
-        one file per scale, job and device, whichever run id it holds (:mod:`ncactl.checkpoint`)."""
+    def checkpoint_file(self, spec: RunSpec, seed: int, device: str) -> "CheckpointFile":
+        """A job's DDQN checkpoint while it trains (``<root>/checkpoints/``, not committed): one file
+        per scale, job and device, whichever run id it holds (:mod:`ncactl.checkpoint`)."""
         name = f"{self.scale}.{spec.experiment}.{spec.variant}.{seed}.{device}.pt"
-        return self.root / "checkpoints" / name
+        return CheckpointFile(self.root / "checkpoints" / name)
 
     def manifest(self, folder: Path) -> dict | None:
         """The manifest of a run folder, or None when it is missing or unreadable."""

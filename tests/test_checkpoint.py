@@ -21,7 +21,7 @@ from ncactl.nstep import NStepAccumulator
 from ncactl.protocol import expand, job_checkpoint
 from ncactl.replay import ReplayMemory
 from ncactl.specs import load_experiments
-from ncactl.store import Store
+from ncactl.store import CheckpointFile, Store
 from tests.test_protocol import TINY_FILE
 
 
@@ -68,13 +68,13 @@ def test_a_killed_and_resumed_run_gives_the_uninterrupted_bytes(make_spec, tmp_p
     uninterrupted: list = []
     reference = train_ddqn(spec, 3, start, log=lambda s, v: uninterrupted.append((s, dict(v))))
 
-    checkpoint = Checkpoint(tmp_path / "run.pt", key="run-id", every_s=0.0)
+    checkpoint = Checkpoint(CheckpointFile(tmp_path / "run.pt"), key="run-id", every_s=0.0)
     with pytest.raises(Killed):
         train_ddqn(spec, 3, start, log=killing_log([], at=6), checkpoint=checkpoint)
-    assert checkpoint.path.exists()
+    assert checkpoint.file.path.exists()
     resumed_log: list = []
     resumed = train_ddqn(spec, 3, start, log=lambda s, v: resumed_log.append((s, dict(v))),
-                         checkpoint=Checkpoint(checkpoint.path, key="run-id", every_s=0.0))
+                         checkpoint=Checkpoint(CheckpointFile(checkpoint.file.path), key="run-id", every_s=0.0))
     (resume,) = resumed.resumed_from
     assert resume["step"] == 5 and resume["cpu"] == cpu_model()  # the kill came in step 6, before its checkpoint
     assert 0 < resume["wall_s"] < resumed.wall_s
@@ -92,8 +92,8 @@ def test_best_weights_from_before_the_checkpoint_serialise_to_the_same_bytes(mak
     best_step = reference.curve_steps[int(np.argmax(reference.curve_scores))]
     assert best_step < 11  # the precondition: the best point is restored, not recomputed
     with pytest.raises(Killed):
-        train_ddqn(spec, 0, start, log=killing_log([], at=12), checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
-    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
+        train_ddqn(spec, 0, start, log=killing_log([], at=12), checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "id", 0.0))
+    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "id", 0.0))
     assert resumed.resumed_from[0]["step"] == 11
     assert_same_result(reference, resumed)
 
@@ -102,7 +102,7 @@ def test_a_checkpoint_that_cannot_be_written_warns_and_the_training_goes_on(make
     spec = make_spec()
     start = build_nca(spec, 0).snapshot()
     (tmp_path / "file").write_text("a file where the checkpoint folder should be")
-    checkpoint = Checkpoint(tmp_path / "file" / "run.pt", "id", 0.0)
+    checkpoint = Checkpoint(CheckpointFile(tmp_path / "file" / "run.pt"), "id", 0.0)
     with pytest.warns(RuntimeWarning, match="checkpoint not saved"):
         result = train_ddqn(spec, 0, start, checkpoint=checkpoint)
     assert_same_result(train_ddqn(spec, 0, start), result)
@@ -113,14 +113,16 @@ def test_the_checkpoint_keeps_its_facts_for_the_resumed_runs_record(make_spec, t
     start = build_nca(spec, 0).snapshot()
     with pytest.raises(Killed):
         train_ddqn(spec, 0, start, log=killing_log([], at=4),
-                   checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0, facts={"commit": "abc"}))
-    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0, facts={"commit": "def"}))
+                   checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "id", 0.0, facts={"commit": "abc"}))
+    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "id", 0.0, facts={"commit": "def"}))
     assert [(r["step"], r["commit"]) for r in resumed.resumed_from] == [(3, "abc")]
 
 
 def test_a_checkpoint_of_another_format_is_ignored_with_a_warning(tmp_path):
-    checkpoint = Checkpoint(tmp_path / "run.pt", "id", 0.0)
-    torch.save({"key": "id", "payload": {"step": 3}}, checkpoint.path)  # the first format had no field
+    checkpoint = Checkpoint(CheckpointFile(tmp_path / "run.pt"), "id", 0.0)
+    buffer = io.BytesIO()
+    torch.save({"key": "id", "payload": {"step": 3}}, buffer)  # the first format had no field
+    checkpoint.file.write(buffer.getvalue())
     with pytest.warns(RuntimeWarning, match="another format"):
         assert checkpoint.load() is None
     checkpoint.save({"step": 3})
@@ -131,8 +133,8 @@ def test_a_checkpoint_of_another_run_is_ignored(make_spec, tmp_path):
     spec = make_spec()
     start = build_nca(spec, 0).snapshot()
     with pytest.raises(Killed):
-        train_ddqn(spec, 3, start, log=killing_log([], at=4), checkpoint=Checkpoint(tmp_path / "run.pt", "old-id", 0.0))
-    result = train_ddqn(spec, 3, start, checkpoint=Checkpoint(tmp_path / "run.pt", "new-id", 0.0))
+        train_ddqn(spec, 3, start, log=killing_log([], at=4), checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "old-id", 0.0))
+    result = train_ddqn(spec, 3, start, checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "new-id", 0.0))
     assert result.resumed_from == []
     assert_same_result(train_ddqn(spec, 3, start), result)
 
@@ -141,7 +143,7 @@ def test_an_unreadable_checkpoint_is_ignored_and_a_finished_run_saves_none_at_it
     spec = make_spec()
     path = tmp_path / "run.pt"
     path.write_bytes(b"half a file")
-    checkpoint = Checkpoint(path, "run-id", every_s=3600.0)  # never due: nothing written over it
+    checkpoint = Checkpoint(CheckpointFile(path), "run-id", every_s=3600.0)  # never due: nothing written over it
     with pytest.warns(RuntimeWarning, match="unreadable"):
         assert checkpoint.load() is None
     with warnings.catch_warnings():
@@ -158,8 +160,8 @@ def test_a_lunarlander_run_resumes_by_replaying_its_episodes(make_spec, tmp_path
     start = build_nca(spec, 0).snapshot()
     reference = train_ddqn(spec, 0, start)
     with pytest.raises(Killed):
-        train_ddqn(spec, 0, start, log=killing_log([], at=5), checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
-    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(tmp_path / "run.pt", "id", 0.0))
+        train_ddqn(spec, 0, start, log=killing_log([], at=5), checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "id", 0.0))
+    resumed = train_ddqn(spec, 0, start, checkpoint=Checkpoint(CheckpointFile(tmp_path / "run.pt"), "id", 0.0))
     assert [r["step"] for r in resumed.resumed_from] == [4]
     assert_same_result(reference, resumed)
 
@@ -227,15 +229,15 @@ def test_a_failed_job_keeps_its_checkpoint_unless_the_failure_would_repeat(tmp_p
     store = Store(tmp_path / "results")
     store.ensure_writable()
     checkpoint = job_checkpoint(job, store)
-    checkpoint.path.parent.mkdir(parents=True)
-    checkpoint.path.write_bytes(b"an earlier session's state")
+    checkpoint.file.path.parent.mkdir(parents=True)
+    checkpoint.file.path.write_bytes(b"an earlier session's state")
 
     def failing(*args, **kwargs):
         raise error
     monkeypatch.setattr(protocol, "train_ddqn", failing)
     outcome = protocol.execute(job, store)
     assert outcome.status == "failed"
-    assert checkpoint.path.exists() == kept
+    assert checkpoint.file.path.exists() == kept
 
 
 def load_experiments_from(folder):
