@@ -37,17 +37,6 @@ def tensors_of(value: Any) -> Any:
     return value
 
 
-def arrays_of(value: Any) -> Any:
-    """The inverse of :func:`tensors_of`: every tensor inside as a numpy array."""
-    if isinstance(value, torch.Tensor):
-        return value.numpy()
-    if isinstance(value, dict):
-        return {k: arrays_of(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return type(value)(arrays_of(v) for v in value)
-    return value
-
-
 def capture(parts: dict[str, Any]) -> dict[str, Any]:
     """The state of every part: modules and optimisers by ``state_dict``, generators by their state,
     anything else by its own ``state_dict`` (pools, memories)."""

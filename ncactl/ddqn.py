@@ -294,8 +294,9 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
 
     The networks, lattices and learning batches live on ``device``; every random draw is made on
     the CPU, and the returned weights are on the CPU. With ``checkpoint`` the loop saves its whole
-    state when the checkpoint is due and, if the file holds this run's state, resumes from it: the same result as without the interruption
-    (:mod:`ncactl.checkpoint`); ``log`` then receives the restored records first.
+    state when the checkpoint is due and, if the file holds this run's state, resumes from it, with
+    the result an uninterrupted run gives (:mod:`ncactl.checkpoint`); ``log`` then receives the
+    restored records first.
 
     Returns:
         the final weights, those of the best validation point, and the validation curve (every

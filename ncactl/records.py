@@ -75,8 +75,8 @@ class TrainingResult:
         nonfinite_replaced: lattices (DDQN) or individuals (ES) replaced for non-finite values.
         wall_s: seconds the training took (over every session of a resumed run).
         resumed_from: where a resumed run went on from, oldest first: ``{"step": the checkpoint's
-            step, "cpu": the CPU model that ran up to it, "wall_s": training seconds up to it}``
-            (empty: never interrupted).
+            step, "cpu": the CPU model that ran up to it, "wall_s": training seconds up to it}`` and the
+            checkpoint's facts (the protocol's ``"commit"``); empty: never interrupted.
     """
 
     state: dict[str, Tensor]

@@ -160,10 +160,16 @@ def write_parquet(frame: pd.DataFrame | pa.Table, path: Path, schema: pa.Schema 
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """``write`` a file at a unique dot-named temporary sibling, then rename it to ``path`` (never half-written)."""
+    """``write`` a file at a unique dot-named temporary sibling, then rename it to ``path`` (never
+    half-written); a write or rename that fails removes the temporary and raises."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise
 
 
 @contextlib.contextmanager
@@ -311,16 +317,9 @@ class CheckpointFile:
             return None
 
     def write(self, data: bytes) -> None:
-        """Replace the file by ``data`` atomically; OSError when it cannot be written."""
-        temporary = self.path.with_name(f".{self.path.name}.tmp")
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            temporary.write_bytes(data)
-            os.replace(temporary, self.path)
-        except OSError:
-            with contextlib.suppress(OSError):
-                temporary.unlink(missing_ok=True)
-            raise
+        """Replace the file by ``data`` atomically (:func:`atomic_write`); OSError when it cannot be written."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(self.path, lambda tmp: tmp.write_bytes(data))
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)

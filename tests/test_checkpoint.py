@@ -12,7 +12,7 @@ import torch
 import yaml
 
 from ncactl import protocol, records
-from ncactl.checkpoint import Checkpoint, CheckpointMismatch, arrays_of, tensors_of
+from ncactl.checkpoint import Checkpoint, CheckpointMismatch, tensors_of
 from ncactl.ddqn import train_ddqn
 from ncactl.envs import EnvPool
 from ncactl.machine import cpu_model
@@ -214,7 +214,7 @@ def test_memory_accumulator_and_env_pool_round_trip_through_tensors():
         slot, _ = pool.sample()
         pool.step(slot, slot % 2)
     twin = EnvPool("CartPole-v1", 3, 20, np.random.default_rng(9))
-    twin.load_state_dict(arrays_of(tensors_of(pool.state_dict())))
+    twin.load_state_dict(tensors_of(pool.state_dict()))
     for _ in range(30):
         (slot, obs), (twin_slot, twin_obs) = pool.sample(), twin.sample()
         assert slot == twin_slot and np.array_equal(obs, twin_obs)
