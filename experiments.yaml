@@ -105,7 +105,11 @@ variants:
   implicit-batch32: {<<: *implicit, ddqn: {batch: 32}}
   implicit-tau0.01: {<<: *implicit, ddqn: {tau: 0.01}}
   implicit-pool: {<<: *implicit, ddqn: {lattice_regime: pool}}   # CODE_VERSION 0.2.0-0.3.0: the learning lattices written back too
-  implicit-persistent: {<<: *implicit, ddqn: {lattice_regime: persistent, next_lattice: after}}
+  implicit-persistent: {<<: *implicit, ddqn: &persistent {lattice_regime: persistent, next_lattice: after}}
+  # ours: what the persistent regime costs, two cheaper points (a full-scale persistent seed is ~70 min on one core):
+  # a quarter of the batch, and half the NCA steps per environment step (the lattice now carries its state between them)
+  implicit-persistent-batch32: {<<: *implicit, ddqn: {<<: *persistent, batch: 32}}
+  implicit-persistent-steps12: {<<: *implicit, nca: {steps: 12}, ddqn: *persistent}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: {lattice_regime: persistent, next_lattice: after}}
@@ -174,6 +178,7 @@ experiments:
     variants: [mlp, mlp-reward-env, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
+               implicit-persistent-batch32, implicit-persistent-steps12,
                explicit-target-persistent,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
