@@ -110,6 +110,10 @@ variants:
   # a quarter of the batch, and half the NCA steps per environment step (the lattice now carries its state between them)
   implicit-persistent-batch32: {<<: *implicit, ddqn: {<<: *persistent, batch: 32}}
   implicit-persistent-steps12: {<<: *implicit, nca: {steps: 12}, ddqn: *persistent}
+  # ours: the persistent regime's best weights balance the pole and lose the cart off the track (seeds 0-2, 8 greedy
+  # episodes each, every one ending at |x| 2.4); two cures of the drift (n-step needs next_lattice same), screened at batch 32
+  implicit-persistent-batch32-centred: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, reward: failure-centred}}
+  implicit-persistent-batch32-gamma0.995: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, gamma: 0.995}}   # failures 200+ steps ahead felt
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: {lattice_regime: persistent, next_lattice: after}}
@@ -179,6 +183,7 @@ experiments:
                mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
                implicit-persistent-batch32, implicit-persistent-steps12,
+               implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
                explicit-target-persistent,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
