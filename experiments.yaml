@@ -117,6 +117,7 @@ variants:
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: {lattice_regime: persistent, next_lattice: after}}
+  explicit-target-persistent-batch32: {control: ddqn, pretrain: *explicit_target, ddqn: {<<: *persistent, batch: 32}}   # the cheaper batch
   implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
   implicit-q-scale5: {<<: *implicit, nca: {q_scale: 5.0}}
   implicit-dueling: {<<: *implicit, nca: {q_readout: dueling}}   # value at q_scale, action gap at advantage_scale 5
@@ -184,7 +185,7 @@ experiments:
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
                implicit-persistent-batch32, implicit-persistent-steps12,
                implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
-               explicit-target-persistent,
+               explicit-target-persistent, explicit-target-persistent-batch32,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
     baselines: [mlp, implicit]
