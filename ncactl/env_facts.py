@@ -79,3 +79,27 @@ def env_info(env_id: str) -> EnvInfo:
     except KeyError:
         known = ", ".join(sorted(ENV_INFO))
         raise ValueError(f"unknown environment {env_id!r}; supported: {known}") from None
+
+
+END_CAUSES = ("cap", "cart", "pole", "ended", "overflow")
+"""How an episode ended (:func:`end_causes`): ``cap`` = truncated at the step cap; CartPole:
+``cart`` = the cart left the track (|x| > 2.4), ``pole`` = the pole fell (|theta| > 12 deg);
+other environments: ``ended`` = terminated; ``overflow`` = stopped because its lattice overflowed
+(the ES option ``es.overflow_ends``, set by the evaluation loop)."""
+
+
+def end_causes(env_id: str, final_obs: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+    """How each episode ended, from its final observation.
+
+    Args:
+        final_obs: [..., obs_dim] the observation each episode ended on (unscaled).
+        terminated: bool [...], True where the episode terminated (False: cut at the cap).
+    Returns:
+        str [...], one of :data:`END_CAUSES` per episode. A CartPole episode that ends with both
+        bounds crossed counts as ``cart``.
+    """
+    terminated = np.asarray(terminated, dtype=bool)
+    if env_id != CARTPOLE:
+        return np.where(terminated, "ended", "cap")
+    off_track = np.abs(np.asarray(final_obs)[..., 0]) > CARTPOLE_X_LIMIT
+    return np.where(terminated, np.where(off_track, "cart", "pole"), "cap")

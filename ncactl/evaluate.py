@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ncactl.env_facts import env_info
+from ncactl.env_facts import end_causes, env_info
 from ncactl.envs import make_batched_env, scale_observation
 from ncactl.nca import NCA, Params, random_lattices, run_env_step
 from ncactl.seeding import EpisodeStreams, RandomSource, uniform
@@ -59,11 +59,14 @@ class Condition:
 
 @dataclass
 class Episodes:
-    """Scores of E episodes for P parameter sets: score / length float/int [E, P]."""
+    """Scores of E episodes for P parameter sets: score / length float/int [E, P]; ``end`` str
+    [E, P], how each ended (``env_facts.end_causes``: cap, cart, pole or ended; ``overflow``: ended
+    by ``overflow_ends``)."""
 
     score: np.ndarray
     length: np.ndarray
     frames: list | None = None
+    end: np.ndarray | None = None
 
 
 def damage_mask(batch: int, height: int, width: int, generator: RandomSource) -> Tensor:
@@ -113,6 +116,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         x = x.transpose(0, 1)
     running = np.arange(n)  # flat indices (episode-major) of the pairs still stepping
     actions = np.zeros(n, dtype=np.int64)
+    overflow_ended = np.zeros(n, dtype=bool)
     frames = [] if record_frames else None
     noise = 0.01 if condition.name == "noisy-update" else 0.0
     for t in range(max_steps):
@@ -128,6 +132,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
         if overflow_ends is not None:
             overflowed = (x.abs().flatten(2).amax(dim=2) > overflow_ends).reshape(-1).cpu().numpy()
             env.alive[running[overflowed]] = False  # ended here: not stepped, scored as it stands
+            overflow_ended[running[overflowed]] = True
         obs, _, done = env.step(actions)
         if done.all():
             break
@@ -144,8 +149,10 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
                 flat = {k: v[index] for k, v in flat.items()}
     score = env.score.reshape(episodes, members).copy()
     length = env.length.reshape(episodes, members).copy()
+    end = np.where(overflow_ended, "overflow", end_causes(env_id, obs, env.terminated))  # finished episodes keep their last obs
+    end = end.reshape(episodes, members)
     env.close()
-    return Episodes(score, length, frames)
+    return Episodes(score, length, frames, end)
 
 
 def apply_condition(x: Tensor, condition: Condition, t: int, generator: RandomSource) -> Tensor:

@@ -83,3 +83,25 @@ def test_overflow_ends_an_episode_once_its_lattice_leaves_the_threshold(tiny_spe
     cut = play(0.5)
     assert (cut.length <= free.length).all()
     assert (cut.length < free.length).any(), "the threshold must bite for the test to mean anything"
+
+
+def test_end_causes_read_the_final_observation() -> None:
+    from ncactl.env_facts import end_causes
+    final = np.array([[2.5, 0, 0.01, 0], [-2.41, 0, 0.3, 0], [0.1, 0, -0.22, 0], [2.5, 0, 0.0, 0]])
+    terminated = np.array([True, True, True, False])
+    assert end_causes("CartPole-v1", final, terminated).tolist() == ["cart", "cart", "pole", "cap"]
+    assert end_causes("LunarLander-v3", np.zeros((2, 8)), np.array([True, False])).tolist() == ["ended", "cap"]
+
+
+def test_each_episode_reports_how_it_ended(tiny_spec) -> None:
+    """Scored episodes say whether the cap, the cart or the pole ended them, as the environment does."""
+    nca = _random_nca(tiny_spec)
+    seeds = episode_seeds(numpy_rng(0, "eval"), 8, evaluation=True)
+    cap = 40
+    result = run_episodes(nca.stacked(), nca, "CartPole-v1", seeds.reshape(-1, 1), cap)
+    end, length = result.end[:, 0], result.length[:, 0]
+    assert set(end) <= {"cap", "cart", "pole"}
+    np.testing.assert_array_equal(end == "cap", length == cap)
+    assert (end != "cap").any(), "a random NCA drops the pole in some of its episodes"
+    capped = run_episodes(nca.stacked(), nca, "CartPole-v1", seeds.reshape(-1, 1), 3)
+    assert (capped.end == "cap").all() and (capped.length == 3).all()

@@ -224,6 +224,7 @@ def test_evaluate_conditions_store_rows_and_gif(tiny_file: Path, tmp_path: Path)
     rows = pd.read_parquet(folder / "robustness.parquet")
     assert sorted(rows["condition"].unique()) == ["clean", "damage", "delete-input:2", "noisy-update"]
     assert (rows.groupby(["condition", "weights"]).size() == 2).all() and set(rows["weights"]) == {"final", "best"}  # both by default
+    assert set(rows["end"]) <= {"cap", "cart", "pole"} and "ends" in result.output
     result = runner.invoke(app, ["evaluate", str(folder), "--condition", "delete-input:9", "--results", str(store.root)])
     assert result.exit_code == 2 and "delete-input" in result.output
     gif = tmp_path / "episode.gif"

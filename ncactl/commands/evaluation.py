@@ -16,7 +16,7 @@ import pandas as pd
 import torch
 
 from ncactl.animation import write_gif
-from ncactl.env_facts import env_info
+from ncactl.env_facts import END_CAUSES, env_info
 from ncactl.evaluate import Condition, run_episodes
 from ncactl.nca import NCA, build_nca
 from ncactl.options import Weights
@@ -70,7 +70,8 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
             result = run_episodes(nca.stacked(), nca, spec.env.id, seeds.reshape(-1, 1), max_steps, parsed)
         rows = pd.DataFrame({"condition": condition, "weights": weights, "episode": np.arange(episodes),
                              "env_seed": seeds, "score": result.score[:, 0].astype(float),
-                             "length": result.length[:, 0].astype(np.int64), "max_steps": max_steps,
+                             "length": result.length[:, 0].astype(np.int64), "end": result.end[:, 0],
+                             "max_steps": max_steps,
                              "eval_seed": seed, "episodes": episodes, "code_version": CODE_VERSION})
         mine, added = store.add_run_rows(folder, "robustness", rows, EVALUATION_KEYS)
     if gif is not None:
@@ -81,8 +82,17 @@ def evaluate_run(run: str, store: Store, *, episodes: int, max_steps: int, condi
     high = env_info(spec.env.id).success_high
     summary = pd.DataFrame([{"episodes": len(mine), "mean": mine["score"].mean(), "std": mine["score"].std(ddof=0),
                              "min": mine["score"].min(), "max": mine["score"].max(),
-                             f"> {high:g}": int((mine["score"] > high).sum())}])
+                             f"> {high:g}": int((mine["score"] > high).sum()), "ends": ends_text(mine)}])
     return summary, added
+
+
+def ends_text(rows: pd.DataFrame) -> str:
+    """How the episodes of ``rows`` ended, counted: for example ``"cap 2, cart 6"`` (``env_facts.END_CAUSES``
+    order; rows stored before the end was recorded count as ``unknown``)."""
+    ends = rows["end"].fillna("unknown") if "end" in rows else pd.Series("unknown", index=rows.index)
+    counts = ends.value_counts()
+    order = [cause for cause in (*END_CAUSES, "unknown") if cause in counts]
+    return ", ".join(f"{cause} {int(counts[cause])}" for cause in order)
 
 
 def reach_of_run(run: str, store: Store, *, samples: int, weights: str, seed: int) -> tuple[pd.DataFrame, bool]:
