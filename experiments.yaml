@@ -114,6 +114,10 @@ variants:
   # episodes each, every one ending at |x| 2.4); two cures of the drift (n-step needs next_lattice same), screened at batch 32
   implicit-persistent-batch32-centred: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, reward: failure-centred}}
   implicit-persistent-batch32-gamma0.995: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, gamma: 0.995}}   # failures 200+ steps ahead felt
+  # ours: its validation curve jumps between ~100 and 500-900 while its best weights hold 576-2000 steps (seed 0):
+  # the policy is found and lost again; two slower learners (lr and tau are paper-fixed: screens, not defaults at full)
+  implicit-persistent-batch32-lr3e-4: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lr: 3.0e-4}}
+  implicit-persistent-batch32-tau0.01: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, tau: 0.01}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: {lattice_regime: persistent, next_lattice: after}}
@@ -185,6 +189,7 @@ experiments:
                implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
                implicit-persistent-batch32, implicit-persistent-steps12,
                implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
+               implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01,
                explicit-target-persistent, explicit-target-persistent-batch32,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
