@@ -87,6 +87,9 @@ variants:
   # 353 / 39 / 23 at sigma0 0.05 against 66 / 56 / 55 at 0.2 (81 at 0.02, seed 0): one seed climbs, the others do not,
   # so the difference is not measured; 0.05 is kept for the seed that learns (docs/method.md section 5)
   es-explicit-target: {control: es, es: {episodes: 4, sigma0: 0.05}, pretrain: *explicit_target}
+  # ours, a screen in `sensitivity`: the same ES with Appendix B's update as printed (p_j + exp(.), so a chosen tensor soon
+  # has every entry mutated: a far stronger mutation than the log-normal rule's 5% of the entries; docs/method.md section 5)
+  es-explicit-target-literal: {control: es, es: {episodes: 4, sigma0: 0.05, rule: literal}, pretrain: *explicit_target}
 
   # the sensitivity experiment (ours): each variant changes one open setting of the loop from the defaults,
   # on the mlp control or on the new architecture after implicit pre-training
@@ -190,7 +193,7 @@ experiments:
                implicit-persistent-batch32, implicit-persistent-steps12,
                implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
                implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01,
-               explicit-target-persistent, explicit-target-persistent-batch32,
+               explicit-target-persistent, explicit-target-persistent-batch32, es-explicit-target-literal,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
     baselines: [mlp, implicit]
