@@ -121,6 +121,11 @@ variants:
   # the policy is found and lost again; two slower learners (lr and tau are paper-fixed: screens, not defaults at full)
   implicit-persistent-batch32-lr3e-4: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lr: 3.0e-4}}
   implicit-persistent-batch32-tau0.01: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, tau: 0.01}}
+  # ours: in the persistent regime a replayed transition's lattice was made by the weights of its time; the replay never
+  # fills (7000 transitions at full) and a quarter of every batch comes from the first 1000 (the early memory), made by the
+  # pre-trained weights. Replay without the early memory, and replay of the last 1000 transitions only
+  implicit-persistent-batch32-early0: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, early_fraction: 0.0}}
+  implicit-persistent-batch32-recent: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, early_fraction: 0.0, memory: 1000}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: {lattice_regime: persistent, next_lattice: after}}
@@ -193,6 +198,7 @@ experiments:
                implicit-persistent-batch32, implicit-persistent-steps12,
                implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
                implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01,
+               implicit-persistent-batch32-early0, implicit-persistent-batch32-recent,
                explicit-target-persistent, explicit-target-persistent-batch32, es-explicit-target-literal,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
