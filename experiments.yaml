@@ -113,11 +113,12 @@ variants:
   # a quarter of the batch, and half the NCA steps per environment step (the lattice now carries its state between them)
   implicit-persistent-batch32: {<<: *implicit, ddqn: {<<: *persistent, batch: 32}}
   implicit-persistent-steps12: {<<: *implicit, nca: {steps: 12}, ddqn: *persistent}
-  # ours: the persistent regime's best weights balance the pole and lose the cart off the track (seeds 0-2, 8 greedy
-  # episodes each, every one ending at |x| 2.4); two cures of the drift (n-step needs next_lattice same), screened at batch 32
+  # ours: the persistent regime's best weights balance the pole and lose the cart off the track (seeds 0-1: 10 greedy
+  # episodes each, all ending with the cart off; seed 2 holds the cap); two cures of the drift (n-step needs next_lattice
+  # same), screened at batch 32
   implicit-persistent-batch32-centred: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, reward: failure-centred}}
   implicit-persistent-batch32-gamma0.995: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, gamma: 0.995}}   # failures 200+ steps ahead felt
-  # ours: its validation curve jumps between ~100 and 500-900 while its best weights hold 576-2000 steps (seed 0):
+  # ours: its validation curve jumps between ~100 and 500-900 while its best weights hold 442-2000 steps (seed 0, 10 episodes):
   # the policy is found and lost again; two slower learners (lr and tau are paper-fixed: screens, not defaults at full)
   implicit-persistent-batch32-lr3e-4: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lr: 3.0e-4}}
   implicit-persistent-batch32-tau0.01: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, tau: 0.01}}
@@ -128,7 +129,7 @@ variants:
   implicit-persistent-batch32-recent: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, early_fraction: 0.0, memory: 1000}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
-  explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: {lattice_regime: persistent, next_lattice: after}}
+  explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: *persistent}
   explicit-target-persistent-batch32: {control: ddqn, pretrain: *explicit_target, ddqn: {<<: *persistent, batch: 32}}   # the cheaper batch
   implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
   implicit-q-scale5: {<<: *implicit, nca: {q_scale: 5.0}}

@@ -65,8 +65,8 @@ class Episodes:
 
     score: np.ndarray
     length: np.ndarray
+    end: np.ndarray
     frames: list | None = None
-    end: np.ndarray | None = None
 
 
 def damage_mask(batch: int, height: int, width: int, generator: RandomSource) -> Tensor:
@@ -152,7 +152,7 @@ def run_episodes(params: Params, nca: NCA, env_id: str, seeds: np.ndarray, max_s
     end = np.where(overflow_ended, "overflow", end_causes(env_id, obs, env.terminated))  # finished episodes keep their last obs
     end = end.reshape(episodes, members)
     env.close()
-    return Episodes(score, length, frames, end)
+    return Episodes(score, length, end, frames)
 
 
 def apply_condition(x: Tensor, condition: Condition, t: int, generator: RandomSource) -> Tensor:
