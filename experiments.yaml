@@ -127,6 +127,9 @@ variants:
   # pre-trained weights. Replay without the early memory, and replay of the last 1000 transitions only
   implicit-persistent-batch32-early0: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, early_fraction: 0.0}}
   implicit-persistent-batch32-recent: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, early_fraction: 0.0, memory: 1000}}
+  # ours: the whole history replayed, each stored lattice first refreshed by re-running the 8 observations before it through
+  # today's weights (R2D2's burn-in, ncactl/burn_in.py): stale lattices answered without forgetting old transitions
+  implicit-persistent-batch32-burnin8: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, burn_in: 8}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: *persistent}
@@ -200,6 +203,7 @@ experiments:
                implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
                implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01,
                implicit-persistent-batch32-early0, implicit-persistent-batch32-recent,
+               implicit-persistent-batch32-burnin8,
                explicit-target-persistent, explicit-target-persistent-batch32, es-explicit-target-literal,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]

@@ -29,7 +29,9 @@ Which lattices act and learn is the option ``lattice_regime`` (docs/method.md se
 - ``persistent``: each environment-pool slot keeps one lattice for its whole episode (a fresh one
   after a reset), so acting sees a coherent history as validation does; each transition stores the
   lattice that preceded its observation, learning evaluates ``Q(s, a, L_s)`` on it plus N-1 pool
-  configurations, and the pool holds the latest acting lattices.
+  configurations, and the pool holds the latest acting lattices. With ``burn_in`` m the stored
+  lattice is refreshed first: the current weights re-run the m observations before s from the
+  lattice that preceded them (:mod:`ncactl.burn_in`).
 
 The network can also be the ``mlp`` control (``nca.network``): the same loop, replay, targets,
 epsilon and validation, with the lattice passed through untouched.
@@ -50,6 +52,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ncactl import records
+from ncactl.burn_in import SlotHistory, refresh_lattices
 from ncactl.checkpoint import Checkpoint, CheckpointMismatch, capture, restore, tensors_of
 from ncactl.env_facts import CARTPOLE_X_LIMIT
 from ncactl.envs import EnvPool, scale_observation
@@ -194,7 +197,7 @@ def condition_gradients(parameters, spec) -> None:
             p.grad.div_(p.grad.norm() + 1e-8)
 
 
-def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[Tensor, Tensor]:
+def learning_lattices(pool: LatticePool, stored: np.ndarray | Tensor | None, d) -> tuple[Tensor, Tensor]:
     """The B*N lattices of a learning batch, rows transition-major (row b*N + i: transition b, lattice i).
 
     Without stored lattices all B*N come from the pool (``fresh_lattices`` of them fresh). With the
@@ -206,7 +209,7 @@ def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[
     """
     if stored is None:
         return pool.sample(d.batch * d.lattices, d.fresh_lattices)
-    stored = torch.from_numpy(stored).to(pool.device).unsqueeze(1)  # [B, 1, C, H, W]
+    stored = torch.as_tensor(stored, device=pool.device).unsqueeze(1)  # [B, 1, C, H, W]
     pooled_rows = d.batch * (d.lattices - 1)
     if pooled_rows == 0:
         return torch.zeros(0, dtype=torch.long, device=pool.device), stored.flatten(0, 1)
@@ -216,7 +219,7 @@ def learning_lattices(pool: LatticePool, stored: np.ndarray | None, d) -> tuple[
 
 
 def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: LatticePool,
-          batch: tuple[Tensor, ...], stored: np.ndarray | None, spec: RunSpec, fire: torch.Generator,
+          batch: tuple[Tensor, ...], stored: np.ndarray | Tensor | None, spec: RunSpec, fire: torch.Generator,
           step: int, outcomes: tuple[Tensor, ...] | None = None,
           discount: Tensor | None = None) -> tuple[float, float]:
     """One learning step (module doc, step 2) on a transition batch; returns (TD loss, mean Q taken).
@@ -314,7 +317,9 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
     envs = EnvPool(spec.env.id, d.env_pool, spec.env.max_steps, numpy_rng(seed, "env"))
     all_actions = d.backup == "all-actions"
     memory = ReplayMemory(policy.n_obs, d.early_memory, d.memory, d.early_fraction,
-                          policy.spec_shape() if persistent else None, policy.n_actions if all_actions else None)
+                          policy.spec_shape() if persistent else None, policy.n_actions if all_actions else None,
+                          d.burn_in)
+    history = SlotHistory(d.burn_in, d.env_pool, policy.n_obs) if d.burn_in else None
     backups = NStepAccumulator(d.n_step, d.gamma, d.env_pool)
     explore, replay, eval_rng = numpy_rng(seed, "explore"), numpy_rng(seed, "replay"), numpy_rng(seed, "eval")
     fire = torch_generator(seed, "fire")
@@ -338,11 +343,17 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
             outcomes = every_outcome(envs, slot, policy.n_actions, spec) if all_actions else None
             next_obs, reward, terminated, truncated = envs.step(slot, action)
             reward = learning_reward(d, reward, terminated, next_obs)
+            stored = before[0, 0].cpu().numpy() if persistent else None
+            if history is not None:  # carried as (window start, (observations, count)) through the backups
+                stored = history.window(slot, stored, scaled)
             for b in backups.push(slot, scaled, action, reward, scale_observation(spec.env.id, next_obs), terminated,
-                                  truncated, before[0, 0].cpu().numpy() if persistent else None, outcomes):
-                memory.add(b.obs, b.action, b.reward, b.next_obs, b.done, b.lattice, b.outcomes, b.discount)
+                                  truncated, stored, outcomes):
+                lattice, window = b.lattice if history is not None else (b.lattice, None)
+                memory.add(b.obs, b.action, b.reward, b.next_obs, b.done, lattice, b.outcomes, b.discount, window)
             if terminated or truncated:
                 ended = True
+                if history is not None:
+                    history.end_episode(slot)
                 break
             obs = next_obs
         if persistent:
@@ -359,6 +370,8 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
                 "eval": eval_rng, "fire": fire, "lattice_gen": lattice_gen}
     if persistent:
         stateful["slot_lattices"] = slot_lattices
+    if history is not None:
+        stateful["history"] = history
     saved = checkpoint.load() if checkpoint is not None else None
     first = 1
     if saved is not None:
@@ -374,8 +387,12 @@ def train_ddqn(spec: RunSpec, seed: int, initial_state: dict[str, Tensor],
         batch = tuple(torch.from_numpy(a) for a in memory.take(drawn))
         outcomes = tuple(torch.from_numpy(a[drawn]) for a in memory.outcomes) if all_actions else None
         discount = torch.from_numpy(memory.discount[drawn]) if d.n_step > 1 else None
-        td_loss, q_mean = learn(policy, target, optimiser, lattices, batch,
-                                memory.lattice[drawn] if persistent else None, spec, fire, step, outcomes, discount)
+        stored = memory.lattice[drawn] if persistent else None
+        if history is not None:
+            stored = refresh_lattices(policy, torch.from_numpy(stored).to(device),
+                                      torch.from_numpy(memory.history[drawn]).to(device),
+                                      torch.from_numpy(memory.history_len[drawn]).to(device), fire)
+        td_loss, q_mean = learn(policy, target, optimiser, lattices, batch, stored, spec, fire, step, outcomes, discount)
         values = {records.TRAIN_TD_LOSS: td_loss, records.TRAIN_EPSILON: epsilon(step, d),
                   records.TRAIN_Q_MEAN: q_mean}
         if d.lattice_regime != "pool":

@@ -49,6 +49,11 @@ def cpu_model() -> str:
     return _cpuinfo().get("model name") or platform.processor() or "unknown"
 
 
+def cpu_vendor() -> str:
+    """The CPU's vendor id, e.g. ``GenuineIntel`` or ``AuthenticAMD`` (``unknown`` where none is reported)."""
+    return _cpuinfo().get("vendor_id") or "unknown"
+
+
 def isa_flags() -> list[str]:
     """The vector instruction sets among :data:`ISA_FLAGS` that the CPU reports."""
     flags = set(_cpuinfo().get("flags", "").split())

@@ -22,15 +22,16 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Backup:
-    """One replay transition as stored: obs and next_obs [D] (scaled); lattice [C, H, W] and outcomes
-    (the all-actions backup's, from obs) carried along unchanged, or None."""
+    """One replay transition as stored: obs and next_obs [D] (scaled); lattice [C, H, W] (with burn-in
+    the tuple ``(lattice, (observations [m, D], count))`` of :meth:`ncactl.burn_in.SlotHistory.window`)
+    and outcomes (the all-actions backup's, from obs) carried along unchanged, or None."""
     obs: np.ndarray
     action: int
     reward: float
     next_obs: np.ndarray
     done: bool
     discount: float
-    lattice: np.ndarray | None
+    lattice: np.ndarray | tuple | None
     outcomes: tuple[np.ndarray, ...] | None
 
 
@@ -58,7 +59,7 @@ class NStepAccumulator:
         self._pending = [deque(tuple(arrays(part) for part in entry) for entry in queue) for queue in state["pending"]]
 
     def push(self, slot: int, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
-             terminated: bool, truncated: bool, lattice: np.ndarray | None = None,
+             terminated: bool, truncated: bool, lattice: np.ndarray | tuple | None = None,
              outcomes: tuple[np.ndarray, ...] | None = None) -> list[Backup]:
         """Add slot ``slot``'s step ``(obs, action, reward, next_obs)``; return the completed backups, oldest first."""
         queue = self._pending[slot]

@@ -15,14 +15,19 @@ class ReplayMemory:
 
     With ``lattice_shape`` (C, H, W) every transition also keeps the lattice that preceded its
     observation (the persistent lattice regime, docs/method.md section 4), allocated up to the capacity
-    actually used.
+    actually used. With ``burn_in`` m as well, that lattice is the one a burn-in window starts from,
+    and the window's observations are kept beside it (:mod:`ncactl.burn_in`).
     """
 
     def __init__(self, obs_dim: int, early_size: int, main_size: int, early_fraction: float,
-                 lattice_shape: tuple[int, int, int] | None = None, n_actions: int | None = None):
+                 lattice_shape: tuple[int, int, int] | None = None, n_actions: int | None = None,
+                 burn_in: int = 0):
         self.early_size, self.main_size, self.early_fraction = early_size, main_size, early_fraction
         capacity = early_size + main_size
         self.lattice = np.zeros((capacity, *lattice_shape), np.float32) if lattice_shape else None
+        # with burn_in: each window's observations [m, D] (right-aligned) and how many it holds
+        self.history = np.zeros((capacity, burn_in, obs_dim), np.float32) if burn_in else None
+        self.history_len = np.zeros(capacity, np.int64) if burn_in else None
         # with n_actions: every action's outcome from obs (the all-actions backup)
         self.outcomes = None if n_actions is None else (np.zeros((capacity, n_actions, obs_dim), np.float32),
                                                         np.zeros((capacity, n_actions), np.float32),
@@ -55,6 +60,8 @@ class ReplayMemory:
             arrays["lattice"] = self.lattice[:used].copy()
         if self.outcomes is not None:
             arrays["outcomes"] = [a[:used].copy() for a in self.outcomes]
+        if self.history is not None:
+            arrays["history"], arrays["history_len"] = self.history[:used].copy(), self.history_len[:used].copy()
         return {"arrays": arrays, "n_early": self.n_early, "n_main": self.n_main, "n_added": self.n_added,
                 "main_cursor": self._main_cursor}
 
@@ -70,13 +77,17 @@ class ReplayMemory:
         if self.outcomes is not None:
             for stored, saved in zip(self.outcomes, arrays["outcomes"], strict=True):
                 stored[:used] = np.asarray(saved)
+        if self.history is not None:
+            self.history[:used], self.history_len[:used] = np.asarray(arrays["history"]), np.asarray(arrays["history_len"])
 
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, done: bool,
             lattice: np.ndarray | None = None, outcomes: tuple[np.ndarray, ...] | None = None,
-            discount: float = 0.0) -> None:
+            discount: float = 0.0, history: tuple[np.ndarray, int] | None = None) -> None:
         """Store one transition; ``done`` means terminated (no bootstrap), not truncated.
 
-        ``lattice`` [C, H, W]: the lattice before ``obs`` was processed (memories with a lattice_shape).
+        ``lattice`` [C, H, W]: the lattice before ``obs`` was processed (memories with a lattice_shape),
+        or with burn-in the one before the window's first observation; ``history``: the window's
+        (observations [m, D], count) (memories with burn_in).
         ``outcomes``: (next_obs [A, D], reward [A], done [A]) of every action from ``obs`` (memories
         with n_actions). ``discount``: the bootstrap's gamma^m (kept for n-step backups; unread otherwise).
         """
@@ -95,6 +106,8 @@ class ReplayMemory:
         if self.outcomes is not None:
             for stored, value in zip(self.outcomes, outcomes, strict=True):
                 stored[slot] = value
+        if self.history is not None:
+            self.history[slot], self.history_len[slot] = history
 
     def sample_index(self, batch: int, rng: np.random.Generator) -> np.ndarray:
         """Indices [batch] of a batch: the early share first, then the main share."""

@@ -261,6 +261,12 @@ class DDQNSpec(Spec):
         description="steps per backup (ours; 1: eq. 8, the thesis): the target is the discounted sum of n rewards "
                     "plus gamma^n Q(s_{t+n}), shorter where the episode ended (ncactl/nstep.py), so a failure "
                     "reaches the actions n steps before it in one backup")
+    burn_in: int = Field(
+        0, ge=0, json_schema_extra=ADDED,
+        description="with lattice_regime persistent (ours; R2D2's burn-in; 0: none): each transition stores the lattice "
+                    "from burn_in steps earlier in its episode (its fresh start, if nearer) and the observations since, "
+                    "and learning re-runs them through the current weights first, so a replayed lattice is the one "
+                    "today's controller would have built, not the one the weights of its time built (ncactl/burn_in.py)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
@@ -290,6 +296,8 @@ class DDQNSpec(Spec):
         if self.n_step > 1 and (self.backup != "taken" or self.next_lattice != "same"):
             raise ValueError("n_step > 1 needs backup: taken and next_lattice: same (the lattice after s is not "
                              "the one before s_{t+n})")
+        if self.burn_in and self.lattice_regime != "persistent":
+            raise ValueError("burn_in needs lattice_regime: persistent (only there is a lattice stored with each transition)")
         return self
 
 

@@ -12,6 +12,7 @@ import torch
 import yaml
 
 from ncactl import protocol, records
+from ncactl.burn_in import SlotHistory
 from ncactl.checkpoint import Checkpoint, CheckpointMismatch, tensors_of
 from ncactl.ddqn import train_ddqn
 from ncactl.envs import EnvPool
@@ -57,6 +58,7 @@ REGIMES = {
     "acting": {},
     "persistent": {"lattice_regime": "persistent", "next_lattice": "after"},
     "persistent + n-step": {"lattice_regime": "persistent", "n_step": 3},
+    "persistent + burn-in": {"lattice_regime": "persistent", "next_lattice": "after", "burn_in": 3},
     "pool": {"lattice_regime": "pool"},
 }
 
@@ -185,19 +187,34 @@ def test_a_live_env_pool_replays_its_episodes_and_refuses_a_state_it_cannot_reac
         EnvPool("LunarLander-v3", 2, 200, np.random.default_rng(7)).load_state_dict(state)
 
 
+def same_payload(a, b) -> bool:
+    """Equal nested tuples of arrays and numbers (what the accumulator carries with a step)."""
+    if isinstance(a, tuple):
+        return isinstance(b, tuple) and len(a) == len(b) and all(same_payload(x, y) for x, y in zip(a, b, strict=True))
+    return np.array_equal(a, b) if a is not None else b is None
+
+
 def test_memory_accumulator_and_env_pool_round_trip_through_tensors():
     rng = np.random.default_rng(1)
-    memory = ReplayMemory(4, 3, 5, 0.25, lattice_shape=(2, 3, 3), n_actions=2)
+    memory = ReplayMemory(4, 3, 5, 0.25, lattice_shape=(2, 3, 3), n_actions=2, burn_in=2)
     pending = NStepAccumulator(3, 0.9, 2)
+    windows = SlotHistory(2, 2, 4)
     for i in range(11):  # early memory full, main ring wrapped
         lattice = rng.normal(size=(2, 3, 3)).astype(np.float32)
         outcomes = (rng.normal(size=(2, 4)).astype(np.float32), np.zeros(2, np.float32), np.ones(2, np.float32))
-        memory.add(rng.normal(size=4), i % 2, -1.0 * i, rng.normal(size=4), i % 3 == 0, lattice, outcomes, 0.5)
+        window = windows.window(i % 2, lattice, rng.normal(size=4).astype(np.float32))
+        memory.add(rng.normal(size=4), i % 2, -1.0 * i, rng.normal(size=4), i % 3 == 0, lattice, outcomes, 0.5,
+                   window[1])
         pending.push(i % 2, rng.normal(size=4).astype(np.float32), 1, 0.0, rng.normal(size=4), False, False,
-                     lattice, outcomes)
-    copy_memory = ReplayMemory(4, 3, 5, 0.25, lattice_shape=(2, 3, 3), n_actions=2)
+                     window, outcomes)
+    copy_memory = ReplayMemory(4, 3, 5, 0.25, lattice_shape=(2, 3, 3), n_actions=2, burn_in=2)
     copy_memory.load_state_dict(tensors_of(memory.state_dict()))
-    for name in ("obs", "next_obs", "action", "reward", "done", "discount", "lattice"):
+    copy_windows = SlotHistory(2, 2, 4)
+    copy_windows.load_state_dict(tensors_of(windows.state_dict()))
+    probe = (rng.normal(size=(2, 3, 3)).astype(np.float32), np.ones(4, np.float32))
+    (start, (seen, count)), (twin_start, (twin_seen, twin_count)) = windows.window(1, *probe), copy_windows.window(1, *probe)
+    assert count == twin_count == 2 and np.array_equal(start, twin_start) and np.array_equal(seen, twin_seen)
+    for name in ("obs", "next_obs", "action", "reward", "done", "discount", "lattice", "history", "history_len"):
         assert np.array_equal(getattr(memory, name), getattr(copy_memory, name)), name
     assert all(np.array_equal(a, b) for a, b in zip(memory.outcomes, copy_memory.outcomes, strict=True))
     draw = np.random.default_rng(5)
@@ -207,7 +224,7 @@ def test_memory_accumulator_and_env_pool_round_trip_through_tensors():
     step = (np.ones(4, np.float32), 0, -1.0, np.ones(4), True, False)
     for a, b in zip(pending.push(0, *step), copy_pending.push(0, *step), strict=True):
         assert a.reward == b.reward and a.discount == b.discount and np.array_equal(a.obs, b.obs)
-        assert np.array_equal(a.lattice, b.lattice)
+        assert same_payload(a.lattice, b.lattice)
 
     pool = EnvPool("CartPole-v1", 3, 20, np.random.default_rng(2))
     for _ in range(30):

@@ -202,9 +202,9 @@ def test_stored_transitions_follow_cartpole_physics(make_spec, monkeypatch):
     truncations: list[bool] = []
     add, env_step = ReplayMemory.add, EnvPool.step
 
-    def record(self, obs, action, reward, next_obs, done, lattice=None, outcomes=None, discount=0.0):
+    def record(self, obs, action, reward, next_obs, done, lattice=None, outcomes=None, discount=0.0, history=None):
         stored.append((np.array(obs), int(action), float(reward), np.array(next_obs), bool(done)))
-        add(self, obs, action, reward, next_obs, done, lattice, outcomes, discount)
+        add(self, obs, action, reward, next_obs, done, lattice, outcomes, discount, history)
 
     def spy(self, slot, action):
         out = env_step(self, slot, action)

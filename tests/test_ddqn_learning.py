@@ -126,9 +126,9 @@ def test_persistent_lattices_follow_their_episode_and_are_stored_with_each_trans
         events.append(("ended", out[2] or out[3]))
         return out
 
-    def spy_add(self, obs, action, reward, next_obs, done, lattice=None, outcomes=None, discount=0.0):
+    def spy_add(self, obs, action, reward, next_obs, done, lattice=None, outcomes=None, discount=0.0, history=None):
         events.append(("stored", lattice.copy(), obs.copy()))
-        return add(self, obs, action, reward, next_obs, done, lattice, outcomes, discount)
+        return add(self, obs, action, reward, next_obs, done, lattice, outcomes, discount, history)
 
     def spy_run(params, x, obs, nca, generator, update_noise=0.0):
         out = env_step(params, x, obs, nca, generator, update_noise)
@@ -203,9 +203,9 @@ def test_the_failure_reward_is_minus_one_on_termination_and_zero_otherwise(make_
     stored: list[tuple[float, bool, float]] = []
     add = ReplayMemory.add
 
-    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None, discount=0.0):
+    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None, discount=0.0, history=None):
         stored.append((r, done, float(next_obs[0]) * CARTPOLE_X_LIMIT))  # next_obs is scaled by x / 2.4
-        return add(self, obs, action, r, next_obs, done, lattice, outcomes, discount)
+        return add(self, obs, action, r, next_obs, done, lattice, outcomes, discount, history)
 
     monkeypatch.setattr(ReplayMemory, "add", spy)
     train_ddqn(spec, 0, fresh(spec))
@@ -236,9 +236,9 @@ def test_the_all_actions_backup_stores_every_actions_outcome_from_the_observatio
     stored: list[tuple] = []
     add = ReplayMemory.add
 
-    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None, discount=0.0):
+    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None, discount=0.0, history=None):
         stored.append((np.array(obs), action, r, np.array(next_obs), done, tuple(np.array(o) for o in outcomes)))
-        return add(self, obs, action, r, next_obs, done, lattice, outcomes, discount)
+        return add(self, obs, action, r, next_obs, done, lattice, outcomes, discount, history)
 
     monkeypatch.setattr(ReplayMemory, "add", spy)
     train_ddqn(spec, 0, fresh(spec))

@@ -3,9 +3,11 @@ results without bumping CODE_VERSION fails (issue 23).
 
 The run is a real ``ncactl train`` in a child process under the portable mode
 (``ncactl.machine.PORTABLE_KERNELS``: MKL and oneDNN on their AVX2 code paths), which gave the same
-bytes whether ATen ran its AVX2 or its AVX-512 kernels (README, reproducibility). It covers
+bytes whether ATen ran its AVX2 or its AVX-512 kernels on an Intel Xeon (README, reproducibility),
+but other bytes on an AMD EPYC (session 23): hashes are recorded per CPU vendor. It covers
 implicit and explicit pre-training, DDQN, the ES and validation. A CPU without AVX2 cannot run the
-portable mode: the test skips there, saying so.
+portable mode, and a vendor with no hash recorded for this code version cannot be checked: the
+test skips there, saying so (and printing the hash to record).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import pytest
 import torch
 import yaml
 
-from ncactl.machine import PORTABLE_KERNELS, isa_flags
+from ncactl.machine import PORTABLE_KERNELS, cpu_vendor, isa_flags
 from ncactl.specs import deep_merge
 from ncactl.store import CODE_VERSION, Store
 from tests.test_protocol import CHILD_ENV, NCACTL, TINY_FILE
@@ -33,9 +35,10 @@ GOLDEN_FILE = deep_merge(TINY_FILE, {
 })
 
 GOLDEN = {
-    # (CODE_VERSION, torch version): sha256 of the metrics and evals of every run folder
-    ("0.3.0", "2.13.0"): "2e2badfb5cd0f63bb9598b1a9a4152ec76d88de03ed1b43ed07152983f9c49f6",
-    ("0.4.0", "2.13.0"): "f5cc8e625d6e1915dabb292738d334322a2a0ae06f6f6006d295cad72d6d8cf5",
+    # (CODE_VERSION, torch version, CPU vendor): sha256 of the metrics and evals of every run folder
+    ("0.3.0", "2.13.0", "GenuineIntel"): "2e2badfb5cd0f63bb9598b1a9a4152ec76d88de03ed1b43ed07152983f9c49f6",
+    ("0.4.0", "2.13.0", "GenuineIntel"): "f5cc8e625d6e1915dabb292738d334322a2a0ae06f6f6006d295cad72d6d8cf5",
+    ("0.4.0", "2.13.0", "AuthenticAMD"): "2f28a7e3fce87b1af5135bdcfa1ed3c6918649a7afd37a460cf3257a7f44bf7c",
 }
 
 
@@ -64,15 +67,17 @@ def test_a_tiny_run_gives_the_recorded_numbers_unless_code_version_was_bumped(tm
                     f"with {isa_flags() or 'no AVX'}")
     version = torch.__version__.split("+")[0]
     digest = golden_digest(tmp_path)
-    key = (CODE_VERSION, version)
+    key = (CODE_VERSION, version, cpu_vendor())
     if key not in GOLDEN:
-        recorded = sorted(torch_version for code, torch_version in GOLDEN if code == CODE_VERSION)
+        recorded = sorted(f"torch {torch_version} on {vendor}" for code, torch_version, vendor in GOLDEN
+                          if code == CODE_VERSION)
         if recorded:
-            pytest.skip(f"no golden hash for torch {version} (recorded for torch {', '.join(recorded)}); "
-                        f"this torch gives {digest}")
+            pytest.skip(f"no golden hash for torch {version} on {cpu_vendor()} (recorded for {', '.join(recorded)}); "
+                        f"here the run gives {digest}: record it as {key!r} in tests/test_golden.py")
         pytest.fail(f"CODE_VERSION {CODE_VERSION} has no golden hash: add {key!r}: {digest!r} to GOLDEN "
                     "in tests/test_golden.py")
     assert digest == GOLDEN[key], (
         "the tiny run's numbers changed but CODE_VERSION did not: bump CODE_VERSION in ncactl/store.py "
         "(and PRETRAIN_CODE_VERSION if pre-trained weights changed), then record the new hash "
-        f"{digest} for {(CODE_VERSION, version)!r} in tests/test_golden.py")
+        f"{digest} for {key!r} in tests/test_golden.py (and run the test on the other CPU vendors "
+        "recorded, or remove their stale hashes)")

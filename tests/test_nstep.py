@@ -94,9 +94,9 @@ def test_cartpole_backups_store_n_step_failure_returns(monkeypatch):
     stored: list[tuple[float, bool, float]] = []
     add = ReplayMemory.add
 
-    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None, discount=0.0):
+    def spy(self, obs, action, r, next_obs, done, lattice=None, outcomes=None, discount=0.0, history=None):
         stored.append((r, done, discount))
-        return add(self, obs, action, r, next_obs, done, lattice, outcomes, discount)
+        return add(self, obs, action, r, next_obs, done, lattice, outcomes, discount, history)
 
     monkeypatch.setattr(ReplayMemory, "add", spy)
     train_ddqn(spec, 0, NCA(spec.nca, 4, 2, torch.Generator().manual_seed(0)).snapshot())
