@@ -187,8 +187,8 @@ experiments:
     overrides: {pretrain: {method: explicit}}
   es-start:
     table: "ours"
-    title: the ES from each pre-training (new architecture, CartPole; not in the thesis, which starts ES from explicit only)
-    variants: [standard, implicit, explicit]
+    title: the ES from each pre-training (new architecture, CartPole; not in the thesis, which starts ES from explicit only), and on the mlp control
+    variants: [standard, implicit, explicit, mlp]   # ours: mlp = the ES's own ceiling, as table3's mlp row is the DDQN loop's
     overrides:
       seeds: 3                     # ours: a diagnostic beside Table V, not a thesis protocol
       control: es
