@@ -130,6 +130,11 @@ variants:
   # ours: the whole history replayed, each stored lattice first refreshed by re-running the 8 observations before it through
   # today's weights (R2D2's burn-in, ncactl/burn_in.py): stale lattices answered without forgetting old transitions
   implicit-persistent-batch32-burnin8: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, burn_in: 8}}
+  # ours: in the persistent regime lattices - 1 of each transition's lattices come from the pool, the latest acting lattices of
+  # other episodes: Q(s, L) is learned on lattices whose history is not s's, which validation never shows. Only the stored lattice,
+  # at half the rows (batch 32) and at the same rows (batch 64)
+  implicit-persistent-batch32-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lattices: 1}}
+  implicit-persistent-batch64-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 64, lattices: 1}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: *persistent}
@@ -203,7 +208,7 @@ experiments:
                implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
                implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01,
                implicit-persistent-batch32-early0, implicit-persistent-batch32-recent,
-               implicit-persistent-batch32-burnin8,
+               implicit-persistent-batch32-burnin8, implicit-persistent-batch32-lattices1, implicit-persistent-batch64-lattices1,
                explicit-target-persistent, explicit-target-persistent-batch32, es-explicit-target-literal,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
