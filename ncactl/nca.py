@@ -235,7 +235,8 @@ def stack_params(members: list[Params]) -> Params:
 #   matmuls on the cells' rows (ncactl.cells); below 32 lattices the memory stays contiguous.
 # - "cells": cells-last at any batch, every layer a channels_last conv or its matmul form, whose
 #   numbers for a lattice do not depend on the batch or population around it. Evaluation uses it
-#   (an episode scores the same alone or in any batch, bit for bit), and small batches run the
+#   (an episode scores the same alone or in any batch, bit for bit on Intel CPUs; on an AMD EPYC
+#   only up to float32 rounding, MKL and oneDNN taking other paths there), and small batches run the
 #   perception as an im2col matmul, 2x faster than oneDNN there.
 
 CELLS_LAST_FROM = 32
