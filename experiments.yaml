@@ -129,10 +129,13 @@ variants:
   implicit-persistent-batch32-recent: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, early_fraction: 0.0, memory: 1000}}
   # ours: the whole history replayed, each stored lattice first refreshed by re-running the 8 observations before it through
   # today's weights (R2D2's burn-in, ncactl/burn_in.py): stale lattices answered without forgetting old transitions
+  # Seed 0 (session 23): 141.7 in 2268 s, as the batch-32 reference (142.2): stale lattices are not the cause; recent seeds 0-2
+  # 219.2 / 158.8 / 143.0 against 142.2 / 171.7 / 113.3 (docs/training-loop.md, session 23)
   implicit-persistent-batch32-burnin8: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, burn_in: 8}}
   # ours: in the persistent regime lattices - 1 of each transition's lattices come from the pool, the latest acting lattices of
   # other episodes: Q(s, L) is learned on lattices whose history is not s's, which validation never shows. Only the stored lattice,
-  # at half the rows (batch 32) and at the same rows (batch 64)
+  # at half the rows (batch 32) and at the same rows (batch 64). Seeds 0-2: 150.5 / 53.7 / 94.8 (worse: the pool lattice stays);
+  # batch 64 seed 0: 150.8
   implicit-persistent-batch32-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lattices: 1}}
   implicit-persistent-batch64-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 64, lattices: 1}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
