@@ -24,3 +24,17 @@ def test_validation_curves_draws_variants_with_different_budgets(tmp_path):
             for seed in (0, 1) for step in np.linspace(0, last, 5)]
     path = validation_curves(pd.DataFrame(rows), "ll", ["ddqn", "es"], tmp_path / "curves.png")
     assert path is not None and path.stat().st_size > 0
+
+
+def test_many_variants_wrap_into_rows_instead_of_one_wide_row(tmp_path):
+    from matplotlib.image import imread
+
+    def figure_shape(n_variants: int) -> tuple[int, int]:
+        rows = [{"experiment": "s", "variant": f"v{k}", "seed": 0, "stage": "control", "step": step,
+                 "episode": 0, "score": float(k + step)} for k in range(n_variants) for step in (0, 50, 100)]
+        names = [f"v{k}" for k in range(n_variants)]
+        return imread(validation_curves(pd.DataFrame(rows), "s", names, tmp_path / f"{n_variants}.png")).shape[:2]
+
+    six, thirteen = figure_shape(6), figure_shape(13)
+    assert thirteen[1] == six[1]  # as wide as one full row
+    assert thirteen[0] > 2 * six[0] * 0.8  # three rows of panels instead

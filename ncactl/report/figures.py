@@ -91,6 +91,11 @@ def budget_fraction(steps: np.ndarray, budgets_differ: bool) -> np.ndarray:
     return steps / steps[-1] if budgets_differ else steps
 
 
+PANELS_PER_ROW = 6
+"""Per-variant panels of :func:`validation_curves` wrap into rows of this many (the sensitivity
+experiment has some 40 variants: one row of them was 15400 pixels wide)."""
+
+
 def validation_curves(
     evals: pd.DataFrame | None,
     experiment: str,
@@ -126,12 +131,14 @@ def validation_curves(
     if not variants:
         return None
     n = len(variants)
-    fig = Figure(figsize=(max(4.0 * n, 8.0), 7.5), layout="constrained")
-    grid = fig.add_gridspec(2, n)
-    top = [fig.add_subplot(grid[0, i]) for i in range(n)]
+    cols = min(n, PANELS_PER_ROW)
+    rows = -(-n // cols)
+    fig = Figure(figsize=(max(4.0 * cols, 8.0), 3.75 * rows + 3.75 + 0.15 * max(0, n - 8)), layout="constrained")
+    grid = fig.add_gridspec(rows + 1, cols, height_ratios=[1.0] * rows + [1.0 + 0.04 * max(0, n - 8)])
+    top = [fig.add_subplot(grid[i // cols, i % cols]) for i in range(n)]
     for ax in top[1:]:
         ax.sharey(top[0])
-    bottom = fig.add_subplot(grid[1, :])
+    bottom = fig.add_subplot(grid[rows, :])
     grids = [_grid(points[points["variant"] == variant]) for variant in variants]
     budgets_differ = len({steps[-1] for steps, _, _ in grids}) > 1
     for i, (variant, (steps, curves, seeds)) in enumerate(zip(variants, grids, strict=True)):
@@ -147,12 +154,14 @@ def validation_curves(
         mean, low, high = bootstrap_band(curves, n_boot=n_boot, seed=seed)
         x = budget_fraction(steps, budgets_differ)
         bottom.plot(x, mean, color=_colour(i), lw=2.0, label=f"{variant} (mean of {_runs(len(seeds))})")
-        bottom.fill_between(x, low, high, color=_colour(i), alpha=0.2, lw=0)
+        if n <= 8:  # forty overlapping bands hide every line
+            bottom.fill_between(x, low, high, color=_colour(i), alpha=0.2, lw=0)
     _threshold_lines([*top, bottom], thresholds)
-    bottom.set_title("mean over runs, shaded: 95% bootstrap interval over runs")
+    bottom.set_title("mean over runs" + (", shaded: 95% bootstrap interval over runs" if n <= 8 else
+                                         " (intervals: the experiment's table)"))
     bottom.set_xlabel("fraction of the training budget" if budgets_differ else xlabel)
     bottom.set_ylabel(ylabel)
-    bottom.legend(fontsize="small", loc="upper left")
+    bottom.legend(fontsize="small" if n <= 8 else "x-small", loc="upper left", ncol=1 if n <= 8 else 3)
     fig.suptitle(title or f"{experiment}: validation score during training")
     return _save(fig, path)
 
