@@ -67,12 +67,12 @@ def refresh_lattices(policy: NCA, start: Tensor, history: Tensor, length: Tensor
         [B, C, H, W] the lattices that precede each transition's observation under today's weights.
     """
     m = history.shape[1]
-    x = start.unsqueeze(1)
+    x, params = start.unsqueeze(1), policy.stacked()
     with torch.no_grad():
         for k in range(m):
             active = k >= m - length  # [B]: the window has reached its observations
             if not bool(active.any()):
                 continue
-            stepped, _ = run_env_step(policy.stacked(), x, history[:, k].unsqueeze(1), policy, generator)
+            stepped, _ = run_env_step(params, x, history[:, k].unsqueeze(1), policy, generator)
             x = torch.where(active.view(-1, 1, 1, 1, 1), stepped, x)
     return x[:, 0]
