@@ -138,6 +138,10 @@ variants:
   # batch 64 seed 0: 150.8
   implicit-persistent-batch32-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lattices: 1}}
   implicit-persistent-batch64-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 64, lattices: 1}}
+  # ours: the two NCA directions not screened by session 23: capacity (a wider cell, its own implicit pre-training) and
+  # more lattice configurations per transition (the thesis's N = batch points this way; 4 rows per transition)
+  implicit-persistent-batch32-wide: {<<: *implicit, nca: {channels: 16, perception_width: 64, hidden_width: 64}, ddqn: {<<: *persistent, batch: 32}}
+  implicit-persistent-batch32-lattices4: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lattices: 4}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: *persistent}
@@ -212,6 +216,7 @@ experiments:
                implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01,
                implicit-persistent-batch32-early0, implicit-persistent-batch32-recent,
                implicit-persistent-batch32-burnin8, implicit-persistent-batch32-lattices1, implicit-persistent-batch64-lattices1,
+               implicit-persistent-batch32-wide, implicit-persistent-batch32-lattices4,
                explicit-target-persistent, explicit-target-persistent-batch32, es-explicit-target-literal,
                implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
                mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
