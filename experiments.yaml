@@ -36,7 +36,8 @@ defaults:
     early_memory: 1000           # paper: first 1000 transitions
     early_fraction: 0.25         # ours: share of each batch from the early memory
     gamma: 0.99                  # ours (the thesis is silent): mlp control, 3 seeds, 3500 steps: curve mean 273 vs 228 at 0.95 (batch 32), 533 vs 273 with batch 128; at 0.95 Q saturates at 20 and the action gap is 2-3% of Q (docs/learning-audit.md)
-    batch: 128                   # ours: mlp control, 3 seeds, gamma 0.99: curve mean 533 (batch 128) vs 273 (32) vs 423 (256); costs the NCA ~2.7x per step
+    batch: 32                    # ours, for the NCA in the persistent regime: seeds 0-2 at full, curve mean 142.4 at batch 32 vs 165.9 at 128
+                                 # (inside the seeds' spread) at a quarter of the cost (1211 s vs 4458 s, seed 0); the mlp keeps 128 (its variant)
     lattices: 2                  # ours: lattice configurations per transition (folded into the batch)
     eps_steps: 1500              # ours: linear 1 -> 0.05 over 1500 steps
     validate_every: 50
@@ -44,9 +45,10 @@ defaults:
     reward: failure              # ours (the thesis says only "Cart-Pole-v2"): -1 on failure, 0 otherwise; mlp control, seeds 0-9, gamma 0.99,
                                  # batch 128, tau 0.1: curve mean 758 (every seed's max 2000) vs 345 with the environment's +1 per step, which
                                  # makes Q climb to ~100 by bootstrapping with an action gap ~1% of it (docs/training-loop.md)
-    next_lattice: same           # docs/method.md eq. 8: s' is evaluated on the L_i that evaluated s
-    lattice_regime: acting       # docs/method.md section 4: only the acting lattices go back to the pool (the thesis's listing);
-                                 # on ContextualBandit-v0 a tiny NCA reaches 0.97 / 0.92 greedy accuracy with it, 0.49 / 0.50 with pool
+    next_lattice: after          # ours: s' on the lattice after processing s (the recurrent backup), the persistent regime's pair
+    lattice_regime: persistent   # ours: each environment slot keeps its lattice through the episode, as validation acts (docs/method.md
+                                 # section 4): new + implicit, seeds 0-2 at full and batch 128: curve mean 165.9 vs 49.0 in the method's
+                                 # acting regime (seeds 0-1), paired by seed and pre-training; the acting regime stays a named option
   es:
     generations: 50              # paper: 50 generations (x3 on LunarLander)
     mu: 20                       # ours: docs/feasibility.md: mu 20 / sigma 0.2 moved, mu 10 / sigma 0.05 did not
@@ -63,7 +65,9 @@ variants:
   new-no-post-process: {nca: {pre_process: true, post_process: false}}
   # ours: the loop's control row, "what the loop can do" (not in the thesis): a 4-64-64-2 MLP (4,610 parameters
   # on CartPole) in place of the NCA, trained by the same train_ddqn, replay, targets, epsilon and validation
-  mlp: &mlp {nca: {network: mlp}, pretrain: {method: none}}
+  # its loop: batch 128 (mlp control, 3 seeds, gamma 0.99: curve mean 533 vs 273 at 32 vs 423 at 256); the lattice regime is
+  # moot without a lattice and pinned to the acting values its stored runs were trained with
+  mlp: &mlp {nca: {network: mlp}, pretrain: {method: none}, ddqn: &acting_loop {lattice_regime: acting, next_lattice: same, batch: 128}}
   # pre-training methods (Tables III-IV)
   standard: {pretrain: {method: standard}}
   implicit: &implicit {pretrain: {method: implicit}}
@@ -82,11 +86,12 @@ variants:
     # with 2 / 4 / 8 episodes, population mean 39 / 59 / 78; the best individual of the 2-episode run flipped the
     # sign of its response to the pole angle from one fresh lattice to the next, and 2 episodes could not see it.
     es: &es_fitness {episodes: 4}
+    ddqn: *acting_loop             # unused by an ES run; pinned to the values its stored runs were hashed with (the run id hashes the whole spec)
   ddqn-explicit-target: {control: ddqn, pretrain: *explicit_target}   # ours: Table V's DDQN from a start that passes
   # ours: Table V's ES from it, mutation sigma0 0.05. Seeds 0-2 (CODE_VERSION 0.4.0, 50 generations): best fitness
   # 353 / 39 / 23 at sigma0 0.05 against 66 / 56 / 55 at 0.2 (81 at 0.02, seed 0): one seed climbs, the others do not,
   # so the difference is not measured; 0.05 is kept for the seed that learns (docs/method.md section 5)
-  es-explicit-target: {control: es, es: {episodes: 4, sigma0: 0.05}, pretrain: *explicit_target}
+  es-explicit-target: {control: es, es: {episodes: 4, sigma0: 0.05}, pretrain: *explicit_target, ddqn: *acting_loop}   # ddqn: as es
   # ours, a screen in `sensitivity`: the same ES with Appendix B's update as printed (p_j + exp(.), so a chosen tensor soon
   # has every entry mutated: a far stronger mutation than the log-normal rule's 5% of the entries; docs/method.md section 5)
   es-explicit-target-literal: {control: es, es: {episodes: 4, sigma0: 0.05, rule: literal}, pretrain: *explicit_target}
@@ -139,7 +144,8 @@ variants:
   implicit-persistent-batch32-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lattices: 1}}
   implicit-persistent-batch64-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 64, lattices: 1}}
   # ours: the two NCA directions not screened by session 23: capacity (a wider cell, its own implicit pre-training) and
-  # more lattice configurations per transition (the thesis's N = batch points this way; 4 rows per transition)
+  # more lattice configurations per transition (the thesis's N = batch points this way; 4 rows per transition).
+  # lattices4 seed 0 (session 24, AMD EPYC): 147.5 (max 389) in 1315 s, as the reference's 142.2 / 171.7 / 113.3
   implicit-persistent-batch32-wide: {<<: *implicit, nca: {channels: 16, perception_width: 64, hidden_width: 64}, ddqn: {<<: *persistent, batch: 32}}
   implicit-persistent-batch32-lattices4: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lattices: 4}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
@@ -171,7 +177,16 @@ experiments:
     table: "Figs. 13-14, 16"
     title: pre-training loss, correlation length and success test of each method (new architecture; explicit-target is ours)
     variants: [standard, implicit, explicit, explicit-target]
-    overrides: {stage: pretrain}
+    overrides: {stage: pretrain, ddqn: *acting_loop}   # ddqn: unused by pre-training; pinned as the es variant's
+  pretraining-lunarlander:
+    table: "ours"
+    title: the success test at the LunarLander lattice (10 x 10), implicit and explicit-target pre-training (new architecture; not in the thesis)
+    variants: [implicit, explicit-target]
+    overrides:
+      stage: pretrain
+      ddqn: {<<: *acting_loop, reward: env}   # unused by pre-training; pinned (and CartPole's failure reward would not validate here)
+      env: {id: LunarLander-v3}
+      nca: {height: 10, width: 10, q_scale: 50.0}   # the lunarlander experiment's lattice: its DDQN and ES runs start from these
   table1:
     table: "I"
     title: old vs new architecture (standard pre-training, DDQN, CartPole)
@@ -205,6 +220,7 @@ experiments:
       seeds: 3                     # ours: a diagnostic beside Table V, not a thesis protocol
       control: es
       es: *es_fitness              # the es variant's fitness
+      ddqn: *acting_loop           # unused by the ES; pinned as the es variant's
   sensitivity:
     table: "ours"
     title: the loop's open settings one at a time around the defaults (DDQN, CartPole; mlp control, new + implicit, new + explicit-target)
@@ -224,6 +240,9 @@ experiments:
     overrides:
       seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol
       control: ddqn
+      # the screen's reference loop: the defaults of CODE_VERSION 0.4.0 (acting regime, batch 128), around which its
+      # variants change one setting; the persistent regime at batch 32, the defaults now, is its variant implicit-persistent-batch32
+      ddqn: *acting_loop
   lunarlander:
     table: "Figs. 19-20"
     title: DDQN vs ES on LunarLander-v3, 3x budget (explicit pre-training)

@@ -95,7 +95,8 @@ def test_experiments_file_loads_and_every_job_resolves(tmp_path):
                 assert spec.ddqn.fresh_lattices <= spec.ddqn.batch * spec.ddqn.lattices
                 if spec.arch != "mlp":  # the mlp is the loop's control row, not a compared architecture
                     counts.append(parameter_count(spec.nca, info.obs_dim))
-            assert max(counts) <= 1.15 * min(counts), (name, scale, counts)  # variants compare fairly
+            if not experiments.entry(name).baselines:  # a sensitivity screen may vary the capacity on purpose
+                assert max(counts) <= 1.15 * min(counts), (name, scale, counts)  # variants compare fairly
 
 
 # ----------------------------------------------------------------------------- resolution order
