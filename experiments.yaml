@@ -145,7 +145,8 @@ variants:
   implicit-persistent-batch64-lattices1: {<<: *implicit, ddqn: {<<: *persistent, batch: 64, lattices: 1}}
   # ours: the two NCA directions not screened by session 23: capacity (a wider cell, its own implicit pre-training) and
   # more lattice configurations per transition (the thesis's N = batch points this way; 4 rows per transition).
-  # lattices4 seed 0 (session 24, AMD EPYC): 147.5 (max 389) in 1315 s, as the reference's 142.2 / 171.7 / 113.3
+  # seed 0 (session 24, AMD EPYC): wide 175.5 (max 2000) in 1812 s, lattices4 147.5 (max 389) in 1315 s, both inside the
+  # reference's 142.2 / 171.7 / 113.3: neither the cell's size nor the lattice samples limit the NCA (docs/training-loop.md)
   implicit-persistent-batch32-wide: {<<: *implicit, nca: {channels: 16, perception_width: 64, hidden_width: 64}, ddqn: {<<: *persistent, batch: 32}}
   implicit-persistent-batch32-lattices4: {<<: *implicit, ddqn: {<<: *persistent, batch: 32, lattices: 4}}
   # ours: the persistent regime from the explicit-target start, whose Q forgets the lattice it started on
