@@ -43,12 +43,12 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check ncactl tests benchmarks
 	$(VENV)/bin/lint-imports
 
-# Every experiment and ablation at SCALE, the Ising figure, then the report. Resumable: finished
+# Every experiment of experiments.yaml (in its order) at SCALE, the Ising figure, then the report. Resumable: finished
 # jobs are skipped, so rerunning after an interruption loses only the jobs in flight.
 # A finished Ising scan (<results>/ising/scan.parquet) is kept; `make ising` reruns it.
 reproduce: $(STAMP)
 	test -f $(RESULTS)/ising/scan.parquet || $(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))
-	for e in pretraining table1 table2 table3 table4 table5 es-start sensitivity lunarlander; do \
+	for e in $$($(PY) -c "from ncactl.specs import load_experiments; print(*load_experiments('experiments.yaml').names)"); do \
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
 	$(NCACTL) report --results $(RESULTS) --scale $(SCALE); exit $${status:-0}

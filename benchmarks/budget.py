@@ -42,9 +42,6 @@ from ncactl.seeding import episode_seeds, numpy_rng
 from ncactl.specs import Experiments, RunSpec
 from ncactl.store import Store, pretrain_key, training_key
 
-EXPERIMENTS = ("pretraining", "table1", "table2", "table3", "table4", "table5", "es-start", "sensitivity",
-               "lunarlander")  # the Makefile's reproduce target
-
 
 def cpu_seconds(fn, reps: int = 3) -> float:
     """Median thread CPU seconds of ``fn()`` over ``reps`` calls (after one warm-up call)."""
@@ -119,7 +116,7 @@ def run(experiments: Experiments, root: Path, es_lattice_step_s: float, peak_gfl
     store = Store(root, "full")
     lengths = stored_lengths(root)
     jobs, trainings, pre_keys = [], set(), {}
-    for name in EXPERIMENTS:
+    for name in experiments.names:  # the Makefile's reproduce target trains every experiment
         for job in expand(experiments, [name], scale="full"):
             spec = job.spec
             if spec.pretrain.method != "none":
