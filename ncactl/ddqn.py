@@ -255,7 +255,7 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
         td_loss = td_error_loss(q_taken, q_star, d.td_loss)
     loss = td_loss + bound_penalty(after_s, spec.nca)
     if not torch.isfinite(loss):
-        raise records.TrainingDiverged(f"DDQN loss became {float(loss)} at step {step}")
+        raise records.TrainingDiverged(f"DDQN loss became {float(loss.detach())} at step {step}")
     optimiser.zero_grad()
     loss.backward()
     condition_gradients(policy.parameters(), d)

@@ -202,7 +202,7 @@ def pretrain(spec: RunSpec, seed: int, log: records.Log = records.no_log,
             penalty = bound_penalty(x, nspec)
         loss = task + penalty
         if not torch.isfinite(loss):
-            raise records.TrainingDiverged(f"pre-training loss became {float(loss)} at step {step}")
+            raise records.TrainingDiverged(f"pre-training loss became {float(loss.detach())} at step {step}")
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
