@@ -265,15 +265,24 @@ def test_an_interrupted_mlflow_sync_is_repaired_by_the_next(slow_file: Path, tmp
     assert len(active_runs()) == 2
 
 
-COMMITTED_RUN = Path(__file__).resolve().parent.parent / "results/runs/experiment=table3/variant=implicit/seed=3"
+def committed_evaluated_run() -> Path | None:
+    """A committed run folder with stored robustness and reach rows (issue 23's was table3/implicit seed 3,
+    replaced by the rerun at new defaults): any such folder shows whether earlier rows survive."""
+    runs = Path(__file__).resolve().parent.parent / "results/runs"
+    found = sorted(p.parent for p in runs.glob("experiment=*/variant=*/seed=*/robustness.parquet")
+                   if (p.parent / "reach.parquet").is_file())
+    return found[0] if found else None
+
+
+COMMITTED_RUN = committed_evaluated_run()
 
 
 def test_evaluate_and_reach_on_a_copy_of_a_committed_run_keep_every_earlier_row(tmp_path: Path) -> None:
     """Issue 23, defect 2: ``evaluate --weights best --episodes 3`` replaced the 20 committed episodes
     behind a README figure, and every ``reach`` call added a row."""
-    if not (COMMITTED_RUN / "robustness.parquet").is_file():
-        pytest.skip(f"{COMMITTED_RUN} (the committed run of issue 23) is not in this checkout")
-    folder = tmp_path / "seed=3"
+    if COMMITTED_RUN is None:
+        pytest.skip("no committed run with robustness and reach rows in this checkout")
+    folder = tmp_path / COMMITTED_RUN.name
     shutil.copytree(COMMITTED_RUN, folder)
     before = {name: pq.read_table(folder / name).to_pandas() for name in ("robustness.parquet", "reach.parquet")}
     runner = CliRunner()
