@@ -13,31 +13,27 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
-from ncactl.specs import SpecError, load_experiments
-from ncactl.store import CODE_VERSION, run_id
+from ncactl.commands.report import stale_runs
+from ncactl.specs import load_experiments
+from ncactl.store import CODE_VERSION
 
 ROOT = Path(__file__).resolve().parent.parent
 MANIFESTS = sorted((ROOT / "results").glob("**/runs/experiment=*/variant=*/seed=*/manifest.json"))
 
 
-def current_manifests() -> list[dict]:
+def current_runs() -> dict[str, pd.DataFrame]:
+    """Scale -> the (experiment, variant, seed, run_id) of its committed runs of the current code version."""
     manifests = [json.loads(path.read_text()) for path in MANIFESTS]
-    return [m for m in manifests if m.get("code_version") == CODE_VERSION]
+    frame = pd.DataFrame([{key: m[key] for key in ("scale", "experiment", "variant", "seed", "run_id")}
+                          for m in manifests if m.get("code_version") == CODE_VERSION])
+    return {scale: rows.drop(columns="scale") for scale, rows in frame.groupby("scale")} if len(frame) else {}
 
 
 @pytest.mark.skipif(not MANIFESTS or not (ROOT / "experiments.yaml").is_file(), reason="no committed store here")
 def test_every_current_run_matches_its_resolved_spec() -> None:
     experiments = load_experiments(ROOT / "experiments.yaml")
-    stale = []
-    for manifest in current_manifests():
-        where = f"{manifest['experiment']}/{manifest['variant']}/seed {manifest['seed']} ({manifest['scale']})"
-        try:
-            spec = experiments.resolve(manifest["experiment"], manifest["variant"], manifest["scale"])
-        except SpecError:
-            stale.append(f"{where}: no longer in experiments.yaml")
-            continue
-        if run_id(spec, int(manifest["seed"])) != manifest["run_id"]:
-            stale.append(f"{where}: its spec changed")
+    stale = [line for scale, frame in current_runs().items() for line in stale_runs(frame, experiments, scale)[1]]
     assert not stale, "stored runs made stale by experiments.yaml:\n" + "\n".join(stale)
