@@ -51,13 +51,15 @@ reproduce: $(STAMP)
 	for e in $$($(PY) -c "from ncactl.specs import load_experiments; print(*load_experiments('experiments.yaml').names)"); do \
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE); exit $${status:-0}
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) $(README_CLAIMS); exit $${status:-0}
 
 ising: $(STAMP)
 	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))
 
+# at scale full into results/, the README's claims table follows the report's
+README_CLAIMS = $(if $(and $(filter full,$(SCALE)),$(filter results,$(RESULTS))),--readme README.md)
 report: $(STAMP)
-	$(NCACTL) report --results $(RESULTS) --scale $(SCALE)
+	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) $(README_CLAIMS)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run

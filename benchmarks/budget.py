@@ -9,7 +9,8 @@ time, medians):
 - an acting env step (one lattice, ``run_env_step``) and a validation env step (3 episodes,
   ``run_episodes``), per lattice env step;
 - a pre-training step per method (``pretrain``, the difference of two budgets);
-- an ES lattice env step (the population pass of benchmark 2, per lattice env step).
+- an ES lattice env step (the population pass of benchmark 2, per lattice env step); for the mlp
+  control, which steps no lattice, its episode step in a batch of one fitness evaluation's episodes.
 
 Episode lengths are not known before the runs: validation and ES episodes are priced at the
 mean lengths the first reproduction stored (``results/runs``, read only), listed in the output;
@@ -144,8 +145,11 @@ def run(experiments: Experiments, root: Path, es_lattice_step_s: float, peak_gfl
             long_cost[label] = base + episodes * spec.env.max_steps * val
         else:
             per_generation = 2 * spec.es.mu * spec.es.episodes * lengths.get(kind, 50.0)
-            scale = (spec.nca.height * spec.nca.width) / 64
-            cost[label] = long_cost[label] = spec.es.generations * per_generation * es_lattice_step_s * scale
+            if spec.nca.network == "nca":
+                step = es_lattice_step_s * (spec.nca.height * spec.nca.width) / 64
+            else:  # the mlp steps no lattice: its own episode step, a validation's batch of episodes at a time
+                units[f"{label} episode step"] = step = env_step_s(spec, spec.es.episodes)
+            cost[label] = long_cost[label] = spec.es.generations * per_generation * step
     methods = Counter(s.pretrain.method + ("/" + s.env.id if s.env.id != "CartPole-v1" else "") for s in pre_keys.values())
     for method in methods:
         spec = next(s for s in pre_keys.values()

@@ -14,9 +14,9 @@ import json
 from pathlib import Path
 
 from benchmarks.harness import fmt
+from ncactl.report.splice import splice
 
 ROOT = Path(__file__).resolve().parent.parent
-BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 SHOWN = ("matmul_peak_fp32_1thread", "ddqn_step_peak_fraction", "validation_vs_v020", "nca_fwd_b256_peak_fraction",
          "reproduce_machine_hours_as_measured", "reproduce_machine_hours_long_validation")
 
@@ -51,12 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "bench" / "latest.json")
     parser.add_argument("--readme", type=Path, default=ROOT / "README.md")
     args = parser.parse_args(argv)
-    text = args.readme.read_text()
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"{args.readme}: no {BEGIN} ... {END} block to fill")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    args.readme.write_text(f"{head}{BEGIN}\n{render(json.loads(args.json.read_text()))}\n{END}{tail}")
+    try:
+        splice(args.readme, "bench", render(json.loads(args.json.read_text())))
+    except ValueError as error:
+        raise SystemExit(f"{args.readme}: {error} to fill") from error
     return 0
 
 

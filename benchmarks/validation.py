@@ -38,6 +38,8 @@ class Upright:
         self.n, self.max_steps, self.obs_dim = n, max_steps, obs_dim
         self.length = np.zeros(n, dtype=np.int64)
         self.score = np.zeros(n)
+        self.alive = np.ones(n, dtype=bool)
+        self.terminated = np.zeros(n, dtype=bool)  # every episode ends by the step cap
         self._rngs: list[np.random.Generator] = []
 
     def _obs(self) -> np.ndarray:  # each episode's observations from its own seed

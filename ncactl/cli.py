@@ -363,15 +363,16 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
            scale: Annotated[str | None, typer.Option("--scale", help="the scale to report, whose seeds count as expected (default: full, or the one scale that has runs)")] = None,
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            allow_empty: Annotated[bool, typer.Option("--allow-empty", help="render a report with no runs instead of exiting 2")] = False,
+           readme: Annotated[Path | None, typer.Option("--readme", help="also copy the claims table into this Markdown file, between its <!-- claims:begin --> and <!-- claims:end --> lines (make report: README.md)")] = None,
            no_mlflow: Annotated[bool, typer.Option("--no-mlflow", "--no-sync-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`; --no-sync-mlflow: an old name for it)")] = False,
            mlflow_uri: MlflowOpt = None) -> None:
     """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store.
 
     Without --scale: scale full, or the only scale that has runs; when several others have runs,
     or none has, it exits 2 and names the scales that have runs. Examples: `ncactl report`,
-    `ncactl report --results results-smoke --scale smoke --no-mlflow`.
+    `ncactl report --results results-smoke --scale smoke --no-mlflow`, `ncactl report --readme README.md`.
     """
-    from ncactl.commands.report import build_report, pick_scale
+    from ncactl.commands.report import build_report, copy_claims, pick_scale
 
     try:
         specs = load_experiments(experiments)
@@ -388,6 +389,8 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
         out = out or store.report_folder()
         ensure_writable_folder(out, f"report folder {out} is not writable")
         path, problems = build_report(store, specs, out, chosen)
+        if readme is not None:
+            copy_claims(path.parent, readme)
     except (SpecError, StoreError) as error:
         fail(str(error))
     for problem in problems:

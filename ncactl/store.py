@@ -526,6 +526,23 @@ class Store:
         return path.read_text().strip() if path.is_file() else None
 
     @property
+    def first_reproduction_file(self) -> Path:
+        """``<root>/first-reproduction/claims.csv``: the first reproduction's claim verdicts, frozen from
+        git history (:mod:`ncactl.commands.first_reproduction`; one per results directory, scale full)."""
+        return self.root / "first-reproduction" / "claims.csv"
+
+    def first_reproduction_claims(self) -> pd.DataFrame | None:
+        """The frozen first-reproduction claims table, or None when the results directory has none."""
+        path = self.first_reproduction_file
+        return pd.read_csv(path) if path.is_file() else None
+
+    def write_first_reproduction_claims(self, table: pd.DataFrame) -> Path:
+        path = self.first_reproduction_file
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, lambda tmp: table.to_csv(tmp, index=False, lineterminator="\n"))
+        return path
+
+    @property
     def ising_folder(self) -> Path:
         """``<root>/ising``: the Ising scan behind Figs. 1-2 (one per results directory, no scale)."""
         return self.root / "ising"

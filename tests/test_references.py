@@ -13,7 +13,7 @@ CITING = [ROOT / "README.md", ROOT / "experiments.yaml", ROOT / "Makefile", *sor
 CITED = re.compile(r"(?<![\w{<>/.-])((?:[\w.-]+/)*[\w-]+\.(?:md|py|yaml|json))\b")
 # names that are patterns or per-report outputs, not files of the repository
 GENERATED = {"REPORT.md", "FINDINGS.md", "name.md", "latest.json", "manifest.json", "mlflow.json", "spec.json",
-             "info.json", "args.json"}
+             "info.json", "args.json", "claims.md"}
 EXTERNAL = {"NCA_DQN.py", "dqn.py"}  # Variengien's controller, cited by docs/learning-audit.md as his repository's files
 
 

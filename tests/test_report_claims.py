@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ncactl.report.claims import Claim, claims_table
+from ncactl.report.claims import Claim, beside_first, claims_table
 from ncactl.report.stats import difference_ci
 
 
@@ -84,3 +84,28 @@ def test_never_reaches_counts_runs_at_the_environments_success_score() -> None:
     above = runs("ll", {"ddqn": [150, 218]}).assign(env="LunarLander-v3")
     table = claims_table(above, claims=never)
     assert table["verdict"].tolist() == ["does not"] and "1 of 2 runs reached 200" in table["ours (95% CI)"].iloc[0]
+
+
+CHANGED = (Claim("a beats b", "Table X", "tx", "greater", "a", "b", "2 vs 1", changed="the loop"),
+           Claim("c beats d", "Table Y", "ty", "greater", "c", "d", "2 vs 1", changed="the gate"))
+
+
+def test_the_first_reproduction_stands_beside_and_a_changed_verdict_says_what_changed() -> None:
+    now = pd.concat([runs("tx", {"a": [900, 950, 1000, 1050], "b": [100, 120, 140, 160]}),
+                     runs("ty", {"c": [900], "d": [100, 120]})])
+    first = pd.DataFrame({"claim": ["a beats b", "c beats d"], "verdict": ["does not", "replicates"],
+                          "ours (95% CI)": ["10 vs 90 (4 and 4 runs): difference -80 (-90 to -70)", "9 vs 1 (...)"],
+                          "code_version": "0.2.0", "commit": "abc", "runs": 16})
+    table = beside_first(claims_table(now, claims=CHANGED), first, claims=CHANGED)
+    assert table.columns.tolist() == ["claim", "thesis", "ours (95% CI)", "verdict", "first reproduction (0.2.0)",
+                                      "why they differ", "source"]
+    assert table["first reproduction (0.2.0)"].tolist() == ["does not: 10 vs 90", "replicates: 9 vs 1"]
+    # the first claim replicates now and did not then: the change is named; the second is not run now
+    assert table["why they differ"].tolist() == ["the loop", ""]
+
+
+def test_the_same_verdict_needs_no_reason() -> None:
+    now = runs("tx", {"a": [900, 950, 1000, 1050], "b": [100, 120, 140, 160]})
+    first = pd.DataFrame({"claim": ["a beats b"], "verdict": ["replicates"], "ours (95% CI)": ["9 vs 1"],
+                          "code_version": "0.2.0", "commit": "abc", "runs": 8})
+    assert beside_first(claims_table(now, claims=CHANGED[:1]), first, claims=CHANGED[:1])["why they differ"].tolist() == [""]

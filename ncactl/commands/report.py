@@ -11,6 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from ncactl.report import write_report
+from ncactl.report.splice import splice_file
 from ncactl.specs import Experiments, SpecError, spec_differences
 from ncactl.store import FULL_SCALE, Store, StoreError, collect, run_id, run_table, summaries
 
@@ -99,6 +100,20 @@ def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tup
     return pd.Series(current, index=frame.index, dtype=bool), lines
 
 
+def copy_claims(report: Path, readme: Path) -> None:
+    """Put the claims table of the report in folder ``report`` into ``readme``'s ``claims`` block.
+
+    Raises:
+        StoreError: ``readme`` is missing or has no ``<!-- claims:begin -->`` ... ``<!-- claims:end -->`` block.
+    """
+    try:
+        splice_file(readme, "claims", report / "tables" / "claims.md")
+    except FileNotFoundError as error:
+        raise StoreError(f"no file {error.filename} to copy the claims table from or into") from error
+    except ValueError as error:
+        raise StoreError(f"{readme}: {error} to copy the claims table into") from error
+
+
 def scales_with_runs(root: Path) -> dict[str, int]:
     """Scale -> number of stored run folders, for every scale of ``root`` that holds runs."""
     counts = {scaled.scale: len(scaled.run_folders()) for scaled in Store(root).scales()}
@@ -165,11 +180,13 @@ def build_report(store: Store, experiments: Experiments, out: Path | None = None
              f"against the seeds of scale `{scale}`. "
              f"Our numbers beside the thesis's; thresholds and definitions as in docs/method.md section 7.")
     findings = store.findings() or ""  # hand-written reading of this scale's tables, committed
+    first = store.first_reproduction_claims() if scale == FULL_SCALE else None
     path = write_report(out, summaries=frame, evals=evals, metrics=metrics,
                         experiments=_experiment_table(experiments, scale), lattices=_lattices(store, frame),
                         extra_figures=extra, missing=stale, notes=notes, findings=findings,
                         validation_stage="validation",
-                        other_scales=other_scales(store, experiments) if scale == FULL_SCALE else None)
+                        other_scales=other_scales(store, experiments) if scale == FULL_SCALE else None,
+                        first_claims=first)
     return path, problems
 
 

@@ -28,7 +28,7 @@ import pandas as pd
 from ncactl.env_facts import ENV_INFO
 from ncactl.report.stats import difference_ci
 
-__all__ = ["CLAIMS", "Claim", "claims_table", "VERDICT_RULE"]
+__all__ = ["CLAIMS", "Claim", "beside_first", "claims_table", "VERDICT_RULE"]
 
 Kind = Literal["greater", "similar", "reliability", "never"]
 
@@ -44,29 +44,37 @@ class Claim:
     a: str  # the variant the claim is about
     b: str = ""  # the variant it is compared with (greater, similar, reliability)
     thesis: str = ""  # the thesis's numbers, as it gives them
+    changed: str = ""  # what the runs behind it do differently since the first reproduction (CODE_VERSION 0.2.0)
 
+
+_REGIME = "one persistent lattice per environment slot instead of learning lattices written back to the pool"
+_LOOP = f"the DDQN loop (failure reward for +1 per step, gamma 0.99 for 0.95, {_REGIME}; docs/training-loop.md)"
+_LUNAR_LOOP = f"the DDQN loop (gamma 0.99 for 0.95, {_REGIME}; docs/training-loop.md)"
+_GATED = "explicit runs start only from a pre-training that passes the success test (docs/method.md section 3)"
+_SUCCESS_TEST = ("the success test (xi inside the lattice, C(r) decaying, the lattice alive, the outputs seeing the "
+                 "input) replaced the first reproduction's check of xi alone (above a floor, at most the lattice size)")
 
 CLAIMS: tuple[Claim, ...] = (
     Claim("The new architecture trains better than the old one", "Table I", "table1", "greater",
-          "new", "old", "750 vs 52"),
+          "new", "old", "750 vs 52", _LOOP),
     Claim("Removing the pre-process hurts", "Table II", "table2", "greater",
-          "new", "new-no-pre-process", "750 vs 194"),
+          "new", "new-no-pre-process", "750 vs 194", _LOOP),
     Claim("Removing the post-process hurts", "Table II", "table2", "greater",
-          "new", "new-no-post-process", "750 vs 50"),
+          "new", "new-no-post-process", "750 vs 50", _LOOP),
     Claim("The post-process matters more than the pre-process", "Table II", "table2", "greater",
-          "new-no-pre-process", "new-no-post-process", "194 vs 50"),
+          "new-no-pre-process", "new-no-post-process", "194 vs 50", _LOOP),
     Claim("Implicit criticality pre-training beats standard pre-training", "Table III", "table3", "greater",
-          "implicit", "standard", "1198 vs 750"),
+          "implicit", "standard", "1198 vs 750", _LOOP),
     Claim("Explicit criticality pre-training beats implicit", "Table IV", "table4", "greater",
-          "explicit", "implicit", "1364 vs 1198"),
+          "explicit", "implicit", "1364 vs 1198", f"{_LOOP}; {_GATED}"),
     Claim("Explicit pre-training is prone to failure; implicit always succeeds", "Sections V-VI", "pretraining",
-          "reliability", "explicit", "implicit", "no rate given"),
+          "reliability", "explicit", "implicit", "no rate given", _SUCCESS_TEST),
     Claim("The evolution strategy is a viable alternative to DDQN", "Table V", "table5", "similar",
-          "es", "ddqn", "1308 vs 1364"),
+          "es", "ddqn", "1308 vs 1364", f"{_LOOP}; {_GATED}"),
     Claim("On LunarLander, DDQN never reaches a score of 200", "Fig. 19", "lunarlander", "never",
-          "ddqn", thesis="no run"),
+          "ddqn", thesis="no run", changed=f"{_LUNAR_LOOP}; {_GATED}"),
     Claim("On LunarLander, the evolution strategy improves but never reaches 200", "Fig. 20", "lunarlander",
-          "never", "es", thesis="no run"),
+          "never", "es", thesis="no run", changed=_GATED),
 )
 
 VERDICT_RULE = (
@@ -95,6 +103,31 @@ def claims_table(summaries: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0,
         rows.append({"claim": claim.text, "thesis": claim.thesis, "ours (95% CI)": ours, "verdict": verdict,
                      "source": f"{claim.source} (`{claim.experiment}`)"})
     return pd.DataFrame(rows, columns=["claim", "thesis", "ours (95% CI)", "verdict", "source"])
+
+
+def beside_first(table: pd.DataFrame, first: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.DataFrame:
+    """``table`` (:func:`claims_table`) with the first reproduction's verdict beside each claim's, and,
+    where both ran and the verdicts differ, what the runs behind the claim now do differently.
+
+    Args:
+        first: the first reproduction's claims (claim, verdict, ours (95% CI), code_version), as
+            :mod:`ncactl.commands.first_reproduction` freezes them.
+    """
+    version = str(first["code_version"].iloc[0]) if len(first) else "?"
+    column = f"first reproduction ({version})"
+    earlier = {claim: (verdict, str(ours).split(" (")[0])
+               for claim, verdict, ours in zip(first["claim"], first["verdict"], first["ours (95% CI)"], strict=True)}
+    changed = {claim.text: claim.changed for claim in claims}
+    out = table.copy()
+    firsts, whys = [], []
+    for row in table.itertuples(index=False):
+        verdict, numbers = earlier.get(row.claim, ("-", ""))
+        firsts.append(f"{verdict}: {numbers}" if numbers else verdict)
+        ran = "not run" not in (verdict, row.verdict) and verdict != "-"
+        whys.append(changed.get(row.claim, "") if ran and verdict != row.verdict else "")
+    out.insert(out.columns.get_loc("source"), column, firsts)
+    out.insert(out.columns.get_loc("source"), "why they differ", whys)
+    return out
 
 
 def _scores(runs: pd.DataFrame, variant: str, column: str = "mean_score") -> np.ndarray:

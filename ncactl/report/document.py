@@ -17,7 +17,7 @@ from pathlib import Path
 import pandas as pd
 
 from ncactl.env_facts import ENV_INFO
-from ncactl.report.claims import VERDICT_RULE, claims_table
+from ncactl.report.claims import VERDICT_RULE, beside_first, claims_table
 from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves
 from ncactl.report.paper import paper_note
 from ncactl.report.tables import (
@@ -51,6 +51,7 @@ def write_report(
     findings: str = "",
     validation_stage: str | None = None,
     other_scales: Mapping[str, pd.DataFrame] | None = None,
+    first_claims: pd.DataFrame | None = None,
     n_boot: int = 2000,
     seed: int = 0,
 ) -> Path:
@@ -73,6 +74,8 @@ def write_report(
         validation_stage: the evals stage holding validation points (None: all rows).
         other_scales: scale -> summaries of the same experiments at another scale (e.g. long);
             the variants run there get a section with their rows beside this report's.
+        first_claims: the first reproduction's claims (:mod:`ncactl.commands.first_reproduction`),
+            shown beside the current verdicts; None: the claims table alone.
         n_boot, seed: bootstrap resamples and seed for tables and bands.
 
     Returns:
@@ -87,7 +90,7 @@ def write_report(
     lines = ["# ncactl reproduction report", ""]
     if notes:
         lines += [notes.strip(), ""]
-    lines += _claims_section(summaries, tables_dir, n_boot=n_boot, seed=seed)
+    lines += _claims_section(summaries, tables_dir, first_claims, n_boot=n_boot, seed=seed)
     lines += _glossary(n_boot=n_boot, seed=seed)
     if findings:
         lines += [findings.strip(), ""]
@@ -132,12 +135,19 @@ def _label(name: str, info: Mapping) -> str:
     return f"Table {table}" if _ROMAN.fullmatch(table) else table
 
 
-def _claims_section(summaries: pd.DataFrame, tables_dir: Path, *, n_boot: int, seed: int) -> list[str]:
+def _claims_section(summaries: pd.DataFrame, tables_dir: Path, first: pd.DataFrame | None, *,
+                    n_boot: int, seed: int) -> list[str]:
     table = claims_table(summaries, n_boot=n_boot, seed=seed)
+    intro = ("One row per claim; ours from the current runs of the experiment named under source (the "
+             "averages: each run's mean validation score over its training curve, averaged over runs).")
+    if first is not None and len(first):
+        table = beside_first(table, first)
+        commit = str(first["commit"].iloc[0])[:7]
+        intro += (f" Beside it, the first reproduction's verdict by the same rules (CODE_VERSION "
+                  f"{first['code_version'].iloc[0]}, its {first['runs'].iloc[0]} runs as committed at {commit}), "
+                  "and where both ran and the verdicts differ, what the runs behind the claim now do differently.")
     write_table(table, tables_dir, "claims", caption="The thesis's claims against the stored runs")
-    return ["## The thesis's claims, checked", "",
-            "One row per claim; ours from the current runs of the experiment named under source (the "
-            "averages: each run's mean validation score over its training curve, averaged over runs).", "",
+    return ["## The thesis's claims, checked", "", intro, "",
             to_markdown(table), VERDICT_RULE.format(n_boot=n_boot, seed=seed), ""]
 
 
