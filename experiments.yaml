@@ -77,6 +77,9 @@ variants:
   # (scratch): passes all four criteria (xi 1.98, decay 0.54, variance 0.20, reach 0.80); from a fresh NCA the same
   # loss reached xi 3.8 / 2.0 but left the outputs blind (reach 0.0075 / 0.0062 at task weight 1 / 5). docs/method.md
   explicit-target: {pretrain: &explicit_target {method: explicit-target, start: implicit, steps: 1000, explicit_task_weight: 1.0}}
+  # ours: more NCA steps per environment step for a larger lattice (lunarlander-large-sweep): at fire rate 0.5 a signal
+  # crosses ~0.5 cells per step, and 12 x 12 puts the outputs further from the inputs than 10 x 10
+  ddqn-explicit-target-steps32: {control: ddqn, pretrain: *explicit_target, nca: {steps: 32}}
   # control training (Table V, LunarLander)
   ddqn: {control: ddqn}
   es:
@@ -254,6 +257,18 @@ experiments:
       ddqn: {steps: 10500, reward: env}   # paper: 3x the CartPole budget; the environment's shaped reward
       nca: {height: 10, width: 10, q_scale: 50.0}   # ours: 8 input cells + 4 output cells need a wider ring; Q of +-100s
       es: {generations: 150}         # paper: 3x
+  lunarlander-large-sweep:
+    table: "ours"
+    title: the sweep behind lunarlander-large, a 12 x 12 lattice at 24 and 32 NCA steps per environment step (DDQN from explicit-target, LunarLander-v3; not in the thesis)
+    variants: [ddqn-explicit-target, ddqn-explicit-target-steps32]
+    overrides:
+      seeds: 3                     # ours: the issue's short sweep; the chosen point's seeds 0-2 are lunarlander-large's (copied by training key)
+      env: {id: LunarLander-v3}
+      ddqn: {steps: 10500, reward: env}   # lunarlander's budget and reward
+      # ours: the thesis names the lattice as LunarLander's likely limit; 12 x 12 (144 cells) against lunarlander's 10 x 10.
+      # A learning step costs ~1.4x 10 x 10's at 12 x 12 and ~3.2x at 16 x 16 (session 25, B = 32, AMD EPYC, loaded): 16 x 16
+      # would put ten DDQN seeds near 24 job hours, past the reproduction's budget
+      nca: {height: 12, width: 12, q_scale: 50.0}
 
 scales:
   full: {}                       # the paper's protocol counts with the sizes above
