@@ -147,7 +147,7 @@ def run(experiments: Experiments, root: Path, es_lattice_step_s: float, peak_gfl
             per_generation = 2 * spec.es.mu * spec.es.episodes * lengths.get(kind, 50.0)
             if spec.nca.network == "nca":
                 step = es_lattice_step_s * (spec.nca.height * spec.nca.width) / 64
-            else:  # the mlp steps no lattice: its own episode step, a validation's batch of episodes at a time
+            else:  # the mlp steps no lattice: its own episode step, one fitness evaluation's episodes batched
                 units[f"{label} episode step"] = step = env_step_s(spec, spec.es.episodes)
             cost[label] = long_cost[label] = spec.es.generations * per_generation * step
     methods = Counter(s.pretrain.method + ("/" + s.env.id if s.env.id != "CartPole-v1" else "") for s in pre_keys.values())

@@ -47,11 +47,13 @@ class Upright:
 
     def reset(self, seeds) -> np.ndarray:
         self.length[:] = 0
+        self.alive[:] = True
         self._rngs = [np.random.default_rng(int(s)) for s in seeds]
         return self._obs()
 
     def step(self, actions: np.ndarray):
         self.length += self.length < self.max_steps
+        self.alive = self.length < self.max_steps
         self.score = self.length.astype(np.float64)
         return self._obs(), np.ones(self.n, np.float32), self.length >= self.max_steps
 

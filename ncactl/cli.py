@@ -363,7 +363,7 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
            scale: Annotated[str | None, typer.Option("--scale", help="the scale to report, whose seeds count as expected (default: full, or the one scale that has runs)")] = None,
            experiments: ExperimentsOpt = Path("experiments.yaml"), results: ResultsOpt = Path("results"),
            allow_empty: Annotated[bool, typer.Option("--allow-empty", help="render a report with no runs instead of exiting 2")] = False,
-           readme: Annotated[Path | None, typer.Option("--readme", help="also copy the claims table into this Markdown file, between its <!-- claims:begin --> and <!-- claims:end --> lines (make report: README.md)")] = None,
+           readme: Annotated[Path | None, typer.Option("--readme", help="also copy the claims table (scale full only) into this Markdown file, between its <!-- claims:begin --> and <!-- claims:end --> lines (make report: README.md)")] = None,
            no_mlflow: Annotated[bool, typer.Option("--no-mlflow", "--no-sync-mlflow", help="skip the MLflow mirror (catch up later with `ncactl sync`; --no-sync-mlflow: an old name for it)")] = False,
            mlflow_uri: MlflowOpt = None) -> None:
     """Render Tables I-V, the LunarLander table, every figure and REPORT.md from the Parquet store.
@@ -372,7 +372,7 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
     or none has, it exits 2 and names the scales that have runs. Examples: `ncactl report`,
     `ncactl report --results results-smoke --scale smoke --no-mlflow`, `ncactl report --readme README.md`.
     """
-    from ncactl.commands.report import build_report, copy_claims, pick_scale
+    from ncactl.commands.report import build_report, copy_claims, pick_scale, readme_target
 
     try:
         specs = load_experiments(experiments)
@@ -385,6 +385,10 @@ def report(out: Annotated[Path | None, typer.Option("--out", help="report folder
         chosen = pick_scale(results, scale, allow_empty=allow_empty)
         if scale is None and chosen != FULL_SCALE:
             console.print(f"no runs at scale {FULL_SCALE}: reporting scale {chosen}", highlight=False)
+        if readme is not None:
+            if chosen != FULL_SCALE:
+                raise StoreError(f"--readme takes the claims table of scale {FULL_SCALE} (the protocol's), not {chosen}")
+            readme_target(readme)
         store = Store(results, chosen)
         out = out or store.report_folder()
         ensure_writable_folder(out, f"report folder {out} is not writable")

@@ -534,7 +534,7 @@ class Store:
     def first_reproduction_claims(self) -> pd.DataFrame | None:
         """The frozen first-reproduction claims table, or None when the results directory has none."""
         path = self.first_reproduction_file
-        return pd.read_csv(path) if path.is_file() else None
+        return pd.read_csv(path, dtype=str).astype({"runs": int}) if path.is_file() else None
 
     def write_first_reproduction_claims(self, table: pd.DataFrame) -> Path:
         path = self.first_reproduction_file
@@ -692,12 +692,17 @@ def summaries(store: Store) -> tuple[pd.DataFrame, list[str]]:
         if manifest is None:
             problems.append(f"{folder / 'manifest.json'}: unreadable")
             continue
-        rows.append({"experiment": manifest["experiment"], "variant": manifest["variant"],
-                     "seed": manifest["seed"], "status": manifest["status"],
-                     "reason": manifest.get("reason", ""), "wall_s": manifest.get("wall_s"),
-                     "git_commit": manifest.get("git_commit"), "run_id": manifest.get("run_id"),
-                     "reused": bool(manifest.get("reused_from")), **manifest.get("summary", {})})
+        rows.append(summary_row(manifest))
     return pd.DataFrame(rows), problems
+
+
+def summary_row(manifest: dict) -> dict[str, Any]:
+    """A run's row of :func:`summaries`: who it is, its status and cost, and its manifest's ``summary`` block."""
+    return {"experiment": manifest["experiment"], "variant": manifest["variant"],
+            "seed": manifest["seed"], "status": manifest["status"],
+            "reason": manifest.get("reason", ""), "wall_s": manifest.get("wall_s"),
+            "git_commit": manifest.get("git_commit"), "run_id": manifest.get("run_id"),
+            "reused": bool(manifest.get("reused_from")), **manifest.get("summary", {})}
 
 
 # ---------------------------------------------------------------------- MLflow mirror

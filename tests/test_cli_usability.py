@@ -165,18 +165,32 @@ def test_off_a_terminal_a_long_job_prints_plain_progress_lines_and_quiet_prints_
     assert quiet.exit_code == 0 and "current job:" not in quiet.output, quiet.output
 
 
-def test_report_copies_its_claims_table_into_the_readme_block_and_refuses_a_file_without_one(
+def test_report_copies_the_claims_table_into_the_readme_block_and_refuses_a_file_without_one(
         tiny_file: Path, tmp_path: Path) -> None:
+    from ncactl.commands.report import copy_claims
+    from ncactl.store import StoreError
+
     results = tmp_path / "results"
     run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), Store(results, "smoke"))
+    assert report(tiny_file, results).exit_code == 0
+    folder = results / "scales" / "smoke" / "report"
     readme = tmp_path / "README.md"
     readme.write_text("# title\n\n<!-- claims:begin -->\nold table\n<!-- claims:end -->\n\nafter\n")
-    result = report(tiny_file, results, "--readme", str(readme))
-    assert result.exit_code == 0, result.output
-    table = (results / "scales" / "smoke" / "report" / "tables" / "claims.md").read_text().strip()
+    copy_claims(folder, readme)
+    table = (folder / "tables" / "claims.md").read_text().strip()
     assert readme.read_text() == f"# title\n\n<!-- claims:begin -->\n{table}\n<!-- claims:end -->\n\nafter\n"
     plain = tmp_path / "plain.md"
     plain.write_text("no block here\n")
-    refused = report(tiny_file, results, "--readme", str(plain))
-    assert refused.exit_code == 2 and "claims:begin" in refused.output, refused.output
+    with pytest.raises(StoreError, match="claims:begin"):
+        copy_claims(folder, plain)
     assert plain.read_text() == "no block here\n"
+
+
+def test_report_copies_into_the_readme_only_the_full_scales_claims(tiny_file: Path, tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(tiny_file), ["table3"], scale="smoke"), Store(results, "smoke"))
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- claims:begin -->\nthe full table\n<!-- claims:end -->\n")
+    refused = report(tiny_file, results, "--readme", str(readme))
+    assert refused.exit_code == 2 and "scale full" in refused.output, refused.output
+    assert readme.read_text() == "<!-- claims:begin -->\nthe full table\n<!-- claims:end -->\n"

@@ -39,6 +39,8 @@ def test_manifests_are_read_at_the_commit_and_filtered_by_code_version(tmp_path:
     assert sorted(m["seed"] for m in manifests) == [0, 1, 2]
     frame = fr.summaries_of(manifests, "0.2.0")
     assert frame["mean_score"].tolist() == [40.0, 50.0]
+    with pytest.raises(ValueError, match="no run of CODE_VERSION 0.1.0"):
+        fr.first_claims(tmp_path, commit, "0.1.0")  # nothing to freeze: refused, not ten "not run" rows
 
 
 def test_the_committed_first_reproduction_is_what_the_rules_give_on_its_commit() -> None:
@@ -59,3 +61,19 @@ def test_the_readme_shows_the_reports_claims_table() -> None:
     table = (ROOT / "results" / "report" / "tables" / "claims.md").read_text(encoding="utf-8").strip()
     assert block(readme, "claims") == table, "rerun `make report` (ncactl report --readme README.md)"
     assert readme.index("<!-- claims:begin -->") < readme.index("## Performance")  # on its first page
+
+
+@pytest.mark.parametrize("text", [
+    "no markers\n",
+    "<!-- claims:end -->\n<!-- claims:begin -->\n",
+    "<!-- claims:begin -->\na\n<!-- claims:begin -->\n<!-- claims:end -->\n",
+    "prose quoting <!-- claims:begin --> and <!-- claims:end --> inline\n",
+], ids=["missing", "reversed", "duplicated", "quoted"])
+def test_a_block_needs_one_begin_line_then_one_end_line(tmp_path: Path, text: str) -> None:
+    from ncactl.report.splice import splice
+
+    path = tmp_path / "README.md"
+    path.write_text(text)
+    with pytest.raises(ValueError, match="no single"):
+        splice(path, "claims", "table")
+    assert path.read_text() == text

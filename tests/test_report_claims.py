@@ -109,3 +109,11 @@ def test_the_same_verdict_needs_no_reason() -> None:
     first = pd.DataFrame({"claim": ["a beats b"], "verdict": ["replicates"], "ours (95% CI)": ["9 vs 1"],
                           "code_version": "0.2.0", "commit": "abc", "runs": 8})
     assert beside_first(claims_table(now, claims=CHANGED[:1]), first, claims=CHANGED[:1])["why they differ"].tolist() == [""]
+
+
+def test_a_claim_the_first_reproduction_did_not_have_shows_a_dash() -> None:
+    now = runs("tx", {"a": [900, 950, 1000, 1050], "b": [100, 120, 140, 160]})
+    first = pd.DataFrame({"claim": ["another claim"], "verdict": ["replicates"], "ours (95% CI)": ["9 vs 1"],
+                          "code_version": "0.2.0", "commit": "abc", "runs": 8})
+    table = beside_first(claims_table(now, claims=CHANGED[:1]), first, claims=CHANGED[:1])
+    assert table["first reproduction (0.2.0)"].tolist() == ["-"] and table["why they differ"].tolist() == [""]

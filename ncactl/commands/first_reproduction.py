@@ -2,7 +2,9 @@
 
 The store holds only runs of the current code, so the verdicts of the first full reproduction
 (179 runs, complete at commit ``FIRST_COMMIT``) are computed once, by today's claim rules
-(:mod:`ncactl.report.claims`), from the manifests committed at that commit, and kept in
+(:mod:`ncactl.report.claims`), from the manifests committed at that commit (their summaries as
+0.2.0 stored them: the reliability claim reads its ``pretrain_succeeded``, 0.2.0's check of xi
+alone, not today's success test), and kept in
 ``<results>/first-reproduction/claims.csv``; ``ncactl report`` shows them beside the current
 verdicts. Rerun (same bytes: the bootstrap is seeded)::
 
@@ -19,7 +21,7 @@ from pathlib import Path
 import pandas as pd
 
 from ncactl.report.claims import claims_table
-from ncactl.store import Store
+from ncactl.store import Store, summary_row
 
 FIRST_COMMIT = "a424d25860820482fce257df784b5a7cbe3023f4"
 """main's commit when the first reproduction's last run (lunarlander seed 9) was committed."""
@@ -33,7 +35,7 @@ def _git(repo: Path, *args: str, data: bytes | None = None) -> bytes:
 
 def manifests_at(repo: Path, commit: str, runs: str = "results/runs") -> list[dict]:
     """Every run manifest committed under ``runs`` at ``commit`` (read with one ``git cat-file --batch``)."""
-    names = [n for n in _git(repo, "ls-tree", "-r", "--name-only", commit, "--", runs).decode().splitlines()
+    names = [n for n in _git(repo, "ls-tree", "-r", "--name-only", "--full-tree", commit, "--", runs).decode().splitlines()
              if n.endswith("/manifest.json")]
     out = _git(repo, "cat-file", "--batch", data="".join(f"{commit}:{n}\n" for n in names).encode())
     manifests, at = [], 0
@@ -47,15 +49,15 @@ def manifests_at(repo: Path, commit: str, runs: str = "results/runs") -> list[di
 
 def summaries_of(manifests: list[dict], code_version: str) -> pd.DataFrame:
     """One row per run of ``code_version``, the columns :func:`ncactl.store.summaries` gives."""
-    rows = [{"experiment": m["experiment"], "variant": m["variant"], "seed": m["seed"], "status": m["status"],
-             **m.get("summary", {})} for m in manifests if m.get("code_version") == code_version]
-    return pd.DataFrame(rows)
+    return pd.DataFrame([summary_row(m) for m in manifests if m.get("code_version") == code_version])
 
 
 def first_claims(repo: Path, commit: str = FIRST_COMMIT, code_version: str = FIRST_CODE_VERSION) -> pd.DataFrame:
     """The claims table of the runs of ``code_version`` committed at ``commit``: claim, verdict, ours,
     with the commit, the code version and the number of runs behind it."""
     frame = summaries_of(manifests_at(repo, commit), code_version)
+    if frame.empty:
+        raise ValueError(f"no run of CODE_VERSION {code_version} is committed at {commit}")
     table = claims_table(frame)
     table["code_version"], table["commit"], table["runs"] = code_version, commit, len(frame)
     return table[COLUMNS]
@@ -67,7 +69,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--commit", default=FIRST_COMMIT, help="the commit whose store holds the first reproduction")
     parser.add_argument("--repo", type=Path, default=Path("."), help="the git repository (default: .)")
     args = parser.parse_args(argv)
-    table = first_claims(args.repo, args.commit)
+    try:
+        table = first_claims(args.repo, args.commit)
+    except (ValueError, subprocess.CalledProcessError) as error:
+        raise SystemExit(f"nothing written: {error}") from error
     path = Store(args.results).write_first_reproduction_claims(table)
     print(f"{path}: {len(table)} claims from {table['runs'].iloc[0]} runs of CODE_VERSION {FIRST_CODE_VERSION} "
           f"at {args.commit[:7]}")

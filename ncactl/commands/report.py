@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from ncactl.report import write_report
-from ncactl.report.splice import splice_file
+from ncactl.report.splice import check, splice_file
 from ncactl.specs import Experiments, SpecError, spec_differences
 from ncactl.store import FULL_SCALE, Store, StoreError, collect, run_id, run_table, summaries
 
@@ -100,18 +100,25 @@ def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tup
     return pd.Series(current, index=frame.index, dtype=bool), lines
 
 
-def copy_claims(report: Path, readme: Path) -> None:
-    """Put the claims table of the report in folder ``report`` into ``readme``'s ``claims`` block.
+def readme_target(readme: Path) -> None:
+    """Check, before a report is rendered, that ``readme`` has the claims block :func:`copy_claims` fills.
 
     Raises:
-        StoreError: ``readme`` is missing or has no ``<!-- claims:begin -->`` ... ``<!-- claims:end -->`` block.
+        StoreError: ``readme`` is missing or has no single ``<!-- claims:begin -->`` ... ``<!-- claims:end -->`` block.
     """
     try:
-        splice_file(readme, "claims", report / "tables" / "claims.md")
+        check(readme, "claims")
     except FileNotFoundError as error:
-        raise StoreError(f"no file {error.filename} to copy the claims table from or into") from error
+        raise StoreError(f"no file {readme} to copy the claims table into") from error
     except ValueError as error:
         raise StoreError(f"{readme}: {error} to copy the claims table into") from error
+
+
+def copy_claims(report: Path, readme: Path) -> None:
+    """Put the claims table of the report in folder ``report`` into ``readme``'s ``claims`` block
+    (StoreError as :func:`readme_target` says)."""
+    readme_target(readme)
+    splice_file(readme, "claims", report / "tables" / "claims.md")
 
 
 def scales_with_runs(root: Path) -> dict[str, int]:

@@ -1,4 +1,8 @@
-"""Fill a marked block of a Markdown file (the README's claims and performance tables) with generated text."""
+"""Fill a marked block of a Markdown file (the README's claims and performance tables) with generated text.
+
+A block is the lines between a line ``<!-- name:begin -->`` and a line ``<!-- name:end -->``; a
+marker quoted inside other text is not one.
+"""
 
 from __future__ import annotations
 
@@ -10,26 +14,38 @@ def markers(name: str) -> tuple[str, str]:
     return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
 
 
-def block(text: str, name: str) -> str:
-    """What block ``name`` of ``text`` holds now (without its markers and the newlines beside them)."""
+def _bounds(lines: list[str], name: str) -> tuple[int, int]:
+    """Line indices of the block's begin and end markers; ValueError unless exactly one of each, in order."""
     begin, end = markers(name)
-    if begin not in text or end not in text:
-        raise ValueError(f"no {begin} ... {end} block")
-    return text.split(begin, 1)[1].split(end, 1)[0].strip("\n")
+    starts = [i for i, line in enumerate(lines) if line.strip() == begin]
+    ends = [i for i, line in enumerate(lines) if line.strip() == end]
+    if len(starts) != 1 or len(ends) != 1 or starts[0] > ends[0]:
+        raise ValueError(f"no single {begin} ... {end} block (found {len(starts)} begin and {len(ends)} end "
+                         f"lines{', end first' if len(starts) == len(ends) == 1 else ''})")
+    return starts[0], ends[0]
+
+
+def block(text: str, name: str) -> str:
+    """What block ``name`` of ``text`` holds now (without its marker lines)."""
+    lines = text.split("\n")
+    start, stop = _bounds(lines, name)
+    return "\n".join(lines[start + 1:stop])
 
 
 def splice(path: Path, name: str, content: str) -> None:
-    """Replace block ``name`` of the file at ``path`` by ``content``; ValueError when it has no such block."""
-    text = path.read_text(encoding="utf-8")
-    begin, end = markers(name)
-    block(text, name)  # raises without the markers
-    head, rest = text.split(begin, 1)
-    tail = rest.split(end, 1)[1]
-    path.write_text(f"{head}{begin}\n{content.strip(chr(10))}\n{end}{tail}", encoding="utf-8")
+    """Replace block ``name`` of the file at ``path`` by ``content``; ValueError when it has no single such block."""
+    lines = path.read_text(encoding="utf-8").split("\n")
+    start, stop = _bounds(lines, name)
+    lines[start + 1:stop] = content.strip("\n").split("\n")
+    path.write_text("\n".join(lines), encoding="utf-8")
+
+
+def check(path: Path, name: str) -> None:
+    """Raise (FileNotFoundError, ValueError) unless ``path`` exists with a single block ``name``."""
+    _bounds(path.read_text(encoding="utf-8").split("\n"), name)
 
 
 def splice_file(path: Path, name: str, source: Path) -> None:
     """Replace block ``name`` of ``path`` by the text of the file ``source`` (FileNotFoundError if either is missing)."""
-    if not path.is_file():
-        raise FileNotFoundError(2, "no such file", str(path))
+    check(path, name)
     splice(path, name, source.read_text(encoding="utf-8"))
