@@ -83,6 +83,7 @@ BackendOpt = Annotated[Backend, typer.Option("--backend", help="where jobs run: 
 RayOpt = Annotated[str | None, typer.Option("--ray-address", help="join this Ray cluster (default: local)")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="rerun jobs that are already done")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", help="no progress display")]
+DryRunOpt = Annotated[bool, typer.Option("--dry-run", help="list what each job would do (run, reuse, done) and its estimated cost from stored runs of the same kind; run nothing")]
 MlflowOpt = Annotated[str | None, typer.Option("--mlflow-uri", help="MLflow tracking URI (default sqlite:///RESULTS/mlflow.db)")]
 VariantOpt = Annotated[list[str] | None, typer.Option("--variant", help="run only this variant (repeatable)")]
 WeightsOpt = Annotated[Weights, typer.Option("--weights", help="final (end of training) or best (best validation point)")]
@@ -154,7 +155,8 @@ PROTOCOL_OPTIONS = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, defa
                         ("seeds", SeedsOpt, None), ("seed", SeedOpt, None), ("scale", ScaleOpt, FULL_SCALE),
                         ("experiments", ExperimentsOpt, Path("experiments.yaml")), ("results", ResultsOpt, Path("results")),
                         ("workers", WorkersOpt, 1), ("backend", BackendOpt, Backend.local), ("ray_address", RayOpt, None),
-                        ("force", ForceOpt, False), ("quiet", QuietOpt, False), ("mlflow_uri", MlflowOpt, None),
+                        ("force", ForceOpt, False), ("dry_run", DryRunOpt, False), ("quiet", QuietOpt, False),
+                        ("mlflow_uri", MlflowOpt, None),
                         ("no_mlflow", NoMirrorOpt, False), ("variant", VariantOpt, None),
                         ("skip_failed", SkipFailedOpt, False), ("device", DeviceOpt, Device.cpu),
                         ("checkpoint_every", CheckpointOpt, CHECKPOINT_EVERY_S))]
@@ -242,6 +244,9 @@ def run_protocol(names: list[str], experiments: Path, options: ProtocolOptions, 
     a summary; exit 2 when it cannot start, 1 when any job failed, 130 when a signal stopped it."""
     from ncactl import protocol  # torch, gymnasium: import ncactl.protocol 6.5 s, ncactl.cli 2.4 s (measured)
 
+    if options.dry_run:
+        show_plan(names, experiments, options, stage)
+        return
     display = ProtocolDisplay(options)
     try:
         summary = protocol.run_protocol(experiments, names, options, stage, on_start=display.start,
@@ -266,6 +271,38 @@ def run_protocol(names: list[str], experiments: Path, options: ProtocolOptions, 
         console.print(f"  [red]failed[/] {outcome.job}: {outcome.reason}")
     if summary.failed:
         raise typer.Exit(1)
+
+
+def show_plan(names: list[str], experiments: Path, options: ProtocolOptions, stage: str | None) -> None:
+    """``--dry-run``: one line per experiment and variant with its jobs' actions and estimated cost."""
+    from ncactl import protocol
+    from ncactl.commands.plan import estimates, plan, summary_rows
+
+    try:
+        jobs = protocol.protocol_jobs(load_experiments(experiments), names, options, stage)
+    except SpecError as error:
+        fail(str(error))
+    store = Store(options.results, options.scale)
+    planned = plan(jobs, store, force=options.force, skip_failed=options.skip_failed)
+    rows = summary_rows(planned, estimates(planned, store))
+    width = max(len(r["experiment"] + scale_suffix(r["scale"]) + r["variant"]) for r in rows) + 3 if rows else 10
+    console.print(f"{'experiment / variant':<{width}} {'run':>4} {'reuse':>5} {'done':>5} {'job hours':>9}  estimated from",
+                  highlight=False)
+    for row in rows:
+        label = f"{row['experiment']}{scale_suffix(row['scale'])} / {row['variant']}"
+        hours = f"{row['hours']:.1f}" if row["run"] > row["unestimated"] else "?" if row["run"] else "-"
+        source = row["source"] + (f"; {row['unestimated']} unknown" if row["unestimated"] and row["source"] else "")
+        console.print(f"{label:<{width}} {row['run']:>4} {row['reuse']:>5} {row['done'] + row['cached']:>5} {hours:>9}  "
+                      f"{source or ('no stored run of this kind' if row['unestimated'] else '')}",
+                      soft_wrap=True, highlight=False)
+    total = sum(r["hours"] for r in rows)
+    unknown = sum(r["unestimated"] for r in rows)
+    console.print(f"dry run, nothing started: {sum(r['run'] for r in rows)} jobs to run (~{total:.1f} job hours"
+                  f"{f', {unknown} without a stored run to estimate from' if unknown else ''}; about "
+                  f"{total / max(options.workers, 1):.1f} h of wall time on {options.workers} worker(s)), "
+                  f"{sum(r['reuse'] for r in rows)} to copy, {sum(r['done'] + r['cached'] for r in rows)} already done. "
+                  "Estimates are medians of stored runs' wall times, on the machines that ran them.",
+                  soft_wrap=True, highlight=False)
 
 
 @app.command()

@@ -68,6 +68,8 @@ class ProtocolOptions:
     """Seconds between a DDQN job's checkpoints (0: none saved; :mod:`ncactl.checkpoint`)."""
     force: bool = False
     """Rerun jobs that are already done."""
+    dry_run: bool = False
+    """List what each job would do and an estimate of its cost; run nothing (the CLI's ``--dry-run``)."""
     skip_failed: bool = False
     """Count jobs stored as failed as done (default: retry them)."""
     quiet: bool = False

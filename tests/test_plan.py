@@ -1,0 +1,53 @@
+"""``--dry-run``: each job's action as run_jobs would take it, estimates from stored runs, and nothing written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+from typer.testing import CliRunner
+
+from ncactl.cli import app
+from ncactl.commands.plan import estimates, plan, summary_rows
+from ncactl.protocol import expand, run_jobs
+from ncactl.specs import load_experiments
+from ncactl.store import Store
+from tests.test_protocol import TINY_FILE
+
+
+def tiny(tmp_path: Path) -> Path:
+    path = tmp_path / "experiments.yaml"
+    path.write_text(yaml.safe_dump(TINY_FILE))
+    return path
+
+
+def test_the_plan_says_done_run_and_reuse_and_estimates_from_the_stored_run(tmp_path: Path) -> None:
+    experiments = load_experiments(tiny(tmp_path))
+    store = Store(tmp_path / "results")
+    run_jobs(expand(experiments, ["table3"], scale="full", seed=0, variants=["standard"]), store)
+    stored = store.manifest(store.run_dir("table3", "standard", 0))["wall_s"]
+    # table2 "new" is table3 "standard" (the same training): copied, never run
+    jobs = expand(experiments, ["table3"], scale="full") + expand(experiments, ["table2"], scale="full", variants=["new"])
+    planned = plan(jobs, store)
+    actions = {(p.job.spec.experiment, p.job.spec.variant, p.job.seed): p.action for p in planned}
+    assert actions == {("table3", "standard", 0): "done", ("table3", "standard", 1): "run",
+                       ("table3", "implicit", 0): "run", ("table3", "implicit", 1): "run",
+                       ("table2", "new", 0): "reuse", ("table2", "new", 1): "reuse"}
+    found = estimates(planned, store)
+    assert found["table3/standard/seed=1"].seconds == stored and found["table3/standard/seed=1"].runs == 1
+    # implicit has no stored run of its own: the nearest kind is the same env, control and architecture
+    assert found["table3/implicit/seed=0"].source.endswith("any pre-training")
+    assert plan(jobs, store, force=True)[0].action == "run"
+    rows = {r["variant"]: r for r in summary_rows(planned, found)}
+    assert (rows["standard"]["run"], rows["standard"]["done"], rows["new"]["reuse"]) == (1, 1, 2)
+
+
+def test_dry_run_writes_nothing_and_lists_every_variant(tmp_path: Path) -> None:
+    path = tiny(tmp_path)
+    results = tmp_path / "results"
+    out = CliRunner().invoke(app, ["train", "table3", "--experiments", str(path), "--results", str(results),
+                                   "--dry-run", "--no-mlflow"])
+    assert out.exit_code == 0, out.output
+    assert "table3 / standard" in out.output and "table3 / implicit" in out.output
+    assert "4 jobs to run" in out.output and "nothing started" in out.output
+    assert not results.exists()
