@@ -37,3 +37,24 @@ def test_every_current_run_matches_its_resolved_spec() -> None:
     experiments = load_experiments(ROOT / "experiments.yaml")
     stale = [line for scale, frame in current_runs().items() for line in stale_runs(frame, experiments, scale)[1]]
     assert not stale, "stored runs made stale by experiments.yaml:\n" + "\n".join(stale)
+
+
+@pytest.mark.skipif(not MANIFESTS or not (ROOT / "experiments.yaml").is_file(), reason="no committed store here")
+@pytest.mark.parametrize("scale", ["full", "long"])
+def test_the_committed_report_is_what_the_committed_store_renders(scale: str, tmp_path: Path, monkeypatch) -> None:
+    """REPORT.md and every table, rendered afresh from the committed runs, equal the committed files byte
+    for byte (figures are left out: their bytes follow matplotlib's version). Fails when runs were committed
+    without re-rendering the report (``ncactl report``, ``--scale long``)."""
+    from ncactl.commands.report import build_report
+    from ncactl.store import Store
+
+    monkeypatch.chdir(ROOT)  # the report names the store by the path it was given, relative here as the CLI's
+    store = Store(Path("results"), scale)
+    committed = store.report_folder()
+    if not committed.is_dir():
+        pytest.skip(f"no committed report at scale {scale}")
+    build_report(store, load_experiments("experiments.yaml"), tmp_path, scale)
+    fresh_tables = sorted(p.name for p in (tmp_path / "tables").iterdir())
+    assert fresh_tables == sorted(p.name for p in (committed / "tables").iterdir())
+    for name in ["REPORT.md", *(f"tables/{t}" for t in fresh_tables)]:
+        assert (tmp_path / name).read_bytes() == (committed / name).read_bytes(), f"{name}: rerun `ncactl report`"

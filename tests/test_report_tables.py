@@ -271,6 +271,19 @@ def test_write_report_is_deterministic(tmp_path):
             )
 
 
+def test_a_rerender_drops_the_tables_and_figures_of_an_experiment_without_runs(tmp_path):
+    store = _store()
+    write_report(tmp_path, **store)
+    assert (tmp_path / "tables" / "table_t1.md").is_file() and (tmp_path / "figures" / "curves_t1.png").is_file()
+    (tmp_path / "figures" / "notes.txt").write_text("kept: not a kind of file the report writes")
+    ising = tmp_path / "figures" / "ising.png"  # made by another command into figures/, shown as an extra figure
+    ising.write_bytes(b"\x89PNG fake")
+    store.update(summaries=store["summaries"].iloc[0:0], evals=None, metrics=None, lattices=None)
+    write_report(tmp_path, **store, extra_figures=[(ising, "Ising")])
+    assert not (tmp_path / "tables" / "table_t1.md").exists() and not (tmp_path / "figures" / "curves_t1.png").exists()
+    assert (tmp_path / "figures" / "notes.txt").is_file() and ising.read_bytes() == b"\x89PNG fake"
+
+
 def test_write_report_on_empty_store(tmp_path):
     experiments = {"t1": {"table": "I", "title": "Old vs new", "variants": ["old", "new"]}}
     report = write_report(tmp_path, summaries=None, evals=None, metrics=None, experiments=experiments)

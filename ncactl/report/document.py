@@ -83,8 +83,10 @@ def write_report(
     """
     out = Path(out_dir)
     tables_dir, figures_dir = out / "tables", out / "figures"
-    tables_dir.mkdir(parents=True, exist_ok=True)
-    figures_dir.mkdir(parents=True, exist_ok=True)
+    keep = {Path(path).resolve() for path, _ in extra_figures}  # figures made elsewhere may live in figures/ already
+    for folder in (tables_dir, figures_dir):
+        folder.mkdir(parents=True, exist_ok=True)
+        _clear_rendered(folder, keep)
     summaries = _frame(summaries)
 
     lines = ["# ncactl reproduction report", ""]
@@ -115,6 +117,18 @@ def write_report(
     report = out / "REPORT.md"
     report.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
     return report
+
+
+RENDERED = (".md", ".csv", ".tex", ".png")
+"""The kinds of file a report writes into its tables/ and figures/ folders."""
+
+
+def _clear_rendered(folder: Path, keep: set[Path]) -> None:
+    """Remove what an earlier report rendered into ``folder`` (but the files in ``keep``), so a table or
+    figure of an experiment that has no current runs any more does not outlive it."""
+    for path in folder.iterdir():
+        if path.is_file() and path.suffix in RENDERED and path.resolve() not in keep:
+            path.unlink()
 
 
 def _frame(df: pd.DataFrame | None) -> pd.DataFrame:
