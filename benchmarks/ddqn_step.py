@@ -27,7 +27,8 @@ from torch import Tensor
 from benchmarks import v020
 from benchmarks.harness import LoadMonitor, Result, interleaved
 from ncactl import ddqn
-from ncactl.nca import NCA, LatticePool, bound_penalty, core_widths, run_env_step
+from ncactl.nca import NCA, bound_penalty, core_widths, run_env_step
+from ncactl.pool import LatticePool
 from ncactl.specs import RunSpec
 
 

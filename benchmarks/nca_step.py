@@ -34,7 +34,7 @@ from torch import Tensor
 
 from benchmarks import fast_nca
 from benchmarks.harness import LoadMonitor, Result, interleaved
-from ncactl import nca
+from ncactl import nca, pool
 from ncactl.specs import NCASpec
 
 BATCHES = (1, 32, 256)
@@ -293,7 +293,7 @@ def step_in_context(spec: NCASpec, batch: int, generator: torch.Generator):
     params = {k: v.detach().unsqueeze(0) for k, v in module.params.items()}
     for name in ("update_w", "update_b", "readout_w", "readout_b"):
         params[name] = (torch.rand(params[name].shape, generator=generator) * 2 - 1) * 0.2
-    x = nca.random_lattices(batch, spec, generator).unsqueeze(1)
+    x = pool.random_lattices(batch, spec, generator).unsqueeze(1)
     obs = torch.rand(batch, 1, 4, generator=generator) * 2 - 1
 
     def as_is(seed: int = 1):

@@ -19,7 +19,8 @@ from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
 from ncactl.envs import scale_observation  # noqa: E402
 from ncactl.evaluate import Condition, apply_condition  # noqa: E402
-from ncactl.nca import NCA, random_lattices, run_env_step  # noqa: E402
+from ncactl.nca import NCA, run_env_step  # noqa: E402
+from ncactl.pool import random_lattices  # noqa: E402
 from ncactl.seeding import EpisodeStreams  # noqa: E402
 from ncactl.specs import RunSpec  # noqa: E402
 

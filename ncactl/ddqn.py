@@ -58,8 +58,9 @@ from ncactl.env_facts import CARTPOLE_X_LIMIT
 from ncactl.envs import EnvPool, scale_observation
 from ncactl.evaluate import run_episodes
 from ncactl.machine import cpu_model
-from ncactl.nca import NCA, LatticePool, bound_penalty, build_nca, random_lattices, run_env_step, stack_params
+from ncactl.nca import NCA, bound_penalty, build_nca, run_env_step, stack_params
 from ncactl.nstep import NStepAccumulator
+from ncactl.pool import LatticePool, random_lattices
 from ncactl.records import EvalRow, TrainingResult
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import episode_seeds, numpy_rng, torch_generator

@@ -34,7 +34,8 @@ from torch import Tensor
 
 from ncactl.env_facts import end_causes, env_info
 from ncactl.envs import make_batched_env, scale_observation
-from ncactl.nca import NCA, Params, random_lattices, run_env_step
+from ncactl.nca import NCA, Params, run_env_step
+from ncactl.pool import random_lattices
 from ncactl.seeding import EpisodeStreams, RandomSource, uniform
 
 DAMAGE_PERIOD = 50

@@ -34,15 +34,14 @@ from torch import Tensor
 from ncactl import criticality, records
 from ncactl.nca import (
     NCA,
-    LatticePool,
     Params,
     bound_penalty,
     build_nca,
     flat_index,
-    random_lattices,
     read_outputs,
     run_steps,
 )
+from ncactl.pool import LatticePool, random_lattices
 from ncactl.seeding import torch_generator
 from ncactl.specs import PretrainSpec, RunSpec
 

@@ -15,7 +15,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ncactl.nca import NCA, Params, random_lattices, run_env_step
+from ncactl.nca import NCA, Params, run_env_step
+from ncactl.pool import random_lattices
 
 
 def r_squared(features: Tensor, inputs: Tensor) -> Tensor:

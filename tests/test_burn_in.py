@@ -10,7 +10,8 @@ import torch
 from ncactl import ddqn
 from ncactl.burn_in import SlotHistory, refresh_lattices
 from ncactl.ddqn import train_ddqn
-from ncactl.nca import build_nca, random_lattices, run_env_step
+from ncactl.nca import build_nca, run_env_step
+from ncactl.pool import random_lattices
 
 
 def test_a_window_holds_the_last_m_observations_and_the_lattice_before_the_first():

@@ -13,7 +13,8 @@ from ncactl import ddqn, records
 from ncactl.ddqn import epsilon, polyak, td_targets, train_ddqn
 from ncactl.env_facts import ENV_INFO
 from ncactl.envs import EnvPool
-from ncactl.nca import NCA, LatticePool, random_lattices
+from ncactl.nca import NCA
+from ncactl.pool import LatticePool, random_lattices
 from ncactl.replay import ReplayMemory
 from ncactl.seeding import EVAL_SEED_OFFSET
 

@@ -15,7 +15,8 @@ from ncactl import ddqn
 from ncactl.ddqn import learning_lattices, train_ddqn
 from ncactl.env_facts import CARTPOLE_X_LIMIT, ENV_INFO
 from ncactl.envs import EnvPool
-from ncactl.nca import NCA, LatticePool, random_lattices, run_env_step
+from ncactl.nca import NCA, run_env_step
+from ncactl.pool import LatticePool, random_lattices
 from ncactl.replay import ReplayMemory
 from ncactl.specs import RunSpec, deep_merge
 from tests.conftest import TINY

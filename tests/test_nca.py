@@ -9,19 +9,18 @@ from ncactl.env_facts import ENV_INFO
 from ncactl.machine import cpu_vendor
 from ncactl.nca import (
     NCA,
-    LatticePool,
     bound_penalty,
     build_nca,
     flat_index,
     io_cells,
     parameter_count,
-    random_lattices,
     read_outputs,
     run_env_step,
     run_steps,
     stack_params,
     update_delta,
 )
+from ncactl.pool import LatticePool, random_lattices
 from ncactl.specs import NCASpec
 from tests.conftest import ARCHS
 
@@ -452,7 +451,8 @@ def test_gradients_reach_every_parameter_after_a_few_steps(make_spec, arch, perc
 
 def test_channels_last_layout_for_big_batches_equals_the_small_batch_path(make_spec) -> None:
     """Batches of >= 32 lattices run channels_last; split into < 32 they do not: same values and grads."""
-    from ncactl.nca import NCA, random_lattices, run_env_step
+    from ncactl.nca import NCA, run_env_step
+    from ncactl.pool import random_lattices
 
     spec = make_spec({"nca": {"fire_rate": 1.0}})
     g = torch.Generator().manual_seed(0)

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from ncactl.ddqn import td_targets, train_ddqn
-from ncactl.nca import NCA, random_lattices
+from ncactl.nca import NCA
 from ncactl.nstep import NStepAccumulator
+from ncactl.pool import random_lattices
 from ncactl.replay import ReplayMemory
 from ncactl.specs import RunSpec, deep_merge
 from tests.conftest import TINY

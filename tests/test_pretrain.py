@@ -9,7 +9,8 @@ import torch
 
 from ncactl import pretrain as pretrain_module
 from ncactl import records
-from ncactl.nca import build_nca, flat_index, random_lattices, read_outputs
+from ncactl.nca import build_nca, flat_index, read_outputs
+from ncactl.pool import random_lattices
 from ncactl.pretrain import (
     POST_PROCESS_PARAMS,
     explicit_loss,
