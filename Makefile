@@ -19,7 +19,7 @@ export ONEDNN_MAX_CPU_ISA := AVX2
 endif
 SMOKE_ISING := --size 16 --equilibration 200 --record 200 --replicas 4 --temperatures 1.9,2.1,2.27,2.5,3.0
 
-.PHONY: install test lint reproduce report bench cross-cpu ising smoke clean
+.PHONY: install test lint reproduce plan report bench cross-cpu ising smoke clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -52,6 +52,13 @@ reproduce: $(STAMP)
 	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --no-mlflow || status=1; \
 	done; \
 	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) $(README_CLAIMS); exit $${status:-0}
+
+# what `make reproduce` would run, copy or skip, per experiment and variant, with its cost estimated from
+# stored runs (ncactl train --dry-run); nothing runs
+plan: $(STAMP)
+	for e in $$($(PY) -c "from ncactl.specs import load_experiments; print(*load_experiments('experiments.yaml').names)"); do \
+	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --dry-run || exit 1; \
+	done
 
 ising: $(STAMP)
 	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))

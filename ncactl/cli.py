@@ -287,7 +287,7 @@ def show_plan(names: list[str], experiments: Path, options: ProtocolOptions, sta
     rows = summary_rows(planned, estimates(planned, store))
     width = max(len(r["experiment"] + scale_suffix(r["scale"]) + r["variant"]) for r in rows) + 3 if rows else 10
     console.print(f"{'experiment / variant':<{width}} {'run':>4} {'reuse':>5} {'done':>5} {'job hours':>9}  estimated from",
-                  highlight=False)
+                  soft_wrap=True, highlight=False)
     for row in rows:
         label = f"{row['experiment']}{scale_suffix(row['scale'])} / {row['variant']}"
         hours = f"{row['hours']:.1f}" if row["run"] > row["unestimated"] else "?" if row["run"] else "-"
