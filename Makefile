@@ -54,11 +54,9 @@ reproduce: $(STAMP)
 	$(NCACTL) report --results $(RESULTS) --scale $(SCALE) $(README_CLAIMS); exit $${status:-0}
 
 # what `make reproduce` would run, copy or skip, per experiment and variant, with its cost estimated from
-# stored runs (ncactl train --dry-run); nothing runs
+# stored runs (the --dry-run of every experiment in one call, so shared trainings count once); nothing runs
 plan: $(STAMP)
-	for e in $$($(PY) -c "from ncactl.specs import load_experiments; print(*load_experiments('experiments.yaml').names)"); do \
-	  $(NCACTL) train $$e --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS) --dry-run || exit 1; \
-	done
+	$(PY) -m ncactl.commands.plan --scale $(SCALE) --results $(RESULTS) --workers $(WORKERS)
 
 ising: $(STAMP)
 	$(NCACTL) criticality ising --results $(RESULTS) $(if $(filter smoke,$(SCALE)),$(SMOKE_ISING))

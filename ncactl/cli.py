@@ -275,34 +275,14 @@ def run_protocol(names: list[str], experiments: Path, options: ProtocolOptions, 
 
 def show_plan(names: list[str], experiments: Path, options: ProtocolOptions, stage: str | None) -> None:
     """``--dry-run``: one line per experiment and variant with its jobs' actions and estimated cost."""
-    from ncactl import protocol
-    from ncactl.commands.plan import estimates, plan, summary_rows
+    from ncactl.commands.plan import plan_lines
 
     try:
-        jobs = protocol.protocol_jobs(load_experiments(experiments), names, options, stage)
+        lines = plan_lines(names, load_experiments(experiments), options, stage)
     except SpecError as error:
         fail(str(error))
-    store = Store(options.results, options.scale)
-    planned = plan(jobs, store, force=options.force, skip_failed=options.skip_failed)
-    rows = summary_rows(planned, estimates(planned, store))
-    width = max(len(r["experiment"] + scale_suffix(r["scale"]) + r["variant"]) for r in rows) + 3 if rows else 10
-    console.print(f"{'experiment / variant':<{width}} {'run':>4} {'reuse':>5} {'done':>5} {'job hours':>9}  estimated from",
-                  soft_wrap=True, highlight=False)
-    for row in rows:
-        label = f"{row['experiment']}{scale_suffix(row['scale'])} / {row['variant']}"
-        hours = f"{row['hours']:.1f}" if row["run"] > row["unestimated"] else "?" if row["run"] else "-"
-        source = row["source"] + (f"; {row['unestimated']} unknown" if row["unestimated"] and row["source"] else "")
-        console.print(f"{label:<{width}} {row['run']:>4} {row['reuse']:>5} {row['done'] + row['cached']:>5} {hours:>9}  "
-                      f"{source or ('no stored run of this kind' if row['unestimated'] else '')}",
-                      soft_wrap=True, highlight=False)
-    total = sum(r["hours"] for r in rows)
-    unknown = sum(r["unestimated"] for r in rows)
-    console.print(f"dry run, nothing started: {sum(r['run'] for r in rows)} jobs to run (~{total:.1f} job hours"
-                  f"{f', {unknown} without a stored run to estimate from' if unknown else ''}; about "
-                  f"{total / max(options.workers, 1):.1f} h of wall time on {options.workers} worker(s)), "
-                  f"{sum(r['reuse'] for r in rows)} to copy, {sum(r['done'] + r['cached'] for r in rows)} already done. "
-                  "Estimates are medians of stored runs' wall times, on the machines that ran them.",
-                  soft_wrap=True, highlight=False)
+    for line in lines:
+        console.print(line, soft_wrap=True, highlight=False)
 
 
 @app.command()

@@ -56,5 +56,7 @@ def test_the_committed_report_is_what_the_committed_store_renders(scale: str, tm
     build_report(store, load_experiments("experiments.yaml"), tmp_path, scale)
     fresh_tables = sorted(p.name for p in (tmp_path / "tables").iterdir())
     assert fresh_tables == sorted(p.name for p in (committed / "tables").iterdir())
+    rendered = {p.name for p in (tmp_path / "figures").iterdir()}  # names only: the bytes follow matplotlib
+    assert rendered == {p.name for p in (committed / "figures").iterdir()}, "stale or missing figures: rerun `ncactl report`"
     for name in ["REPORT.md", *(f"tables/{t}" for t in fresh_tables)]:
         assert (tmp_path / name).read_bytes() == (committed / name).read_bytes(), f"{name}: rerun `ncactl report`"

@@ -51,3 +51,32 @@ def test_dry_run_writes_nothing_and_lists_every_variant(tmp_path: Path) -> None:
     assert "table3 / standard" in out.output and "table3 / implicit" in out.output
     assert "4 jobs to run" in out.output and "nothing started" in out.output
     assert not results.exists()
+
+
+def test_dry_run_leaves_a_populated_store_as_it_was(tmp_path: Path) -> None:
+    path = tiny(tmp_path)
+    results = tmp_path / "results"
+    run_jobs(expand(load_experiments(path), ["table3"], scale="full", seed=0), Store(results))
+    (results / "runs" / ".tmp-leftover").mkdir()  # a stopped writer's leftover: a real run would clean it
+
+    def snapshot() -> dict[str, tuple[int, int]]:
+        return {str(p.relative_to(results)): (p.stat().st_mtime_ns, p.stat().st_size) for p in results.rglob("*")}
+
+    before = snapshot()
+    for args in (["--force"], ["--skip-failed"], []):
+        out = CliRunner().invoke(app, ["train", "table3", "--experiments", str(path), "--results", str(results),
+                                       "--dry-run", "--no-mlflow", *args])
+        assert out.exit_code == 0, out.output
+    assert snapshot() == before
+
+
+def test_a_cached_pre_training_is_not_planned_again_even_forced(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    experiments = load_experiments(tiny(tmp_path))
+    store = Store(tmp_path / "results")
+    jobs = [replace(job, cache_only=True) for job in expand(experiments, ["table3"], scale="full", seed=0,
+                                                            variants=["implicit"])]
+    assert [p.action for p in plan(jobs, store)] == ["run"]
+    run_jobs(jobs, store)
+    assert [p.action for p in plan(jobs, store, force=True)] == ["cached"]

@@ -11,11 +11,15 @@ those of the same environment, control and architecture (whatever their pre-trai
 
 from __future__ import annotations
 
+import argparse
 import statistics
 from dataclasses import dataclass
+from pathlib import Path
 
-from ncactl.protocol import Job, _pretraining_cached, split_duplicates
-from ncactl.store import CODE_VERSION, Store
+from ncactl.options import ProtocolOptions
+from ncactl.protocol import Job, _pretraining_cached, protocol_jobs, split_duplicates
+from ncactl.specs import Experiments, SpecError, load_experiments
+from ncactl.store import CODE_VERSION, FULL_SCALE, Store, scale_suffix
 
 
 @dataclass(frozen=True)
@@ -34,22 +38,26 @@ class Estimate:
 def plan(jobs: list[Job], store: Store, *, force: bool = False, skip_failed: bool = False) -> list[PlannedJob]:
     """Each job's action (module doc) in the order the jobs would be handled: originals, then copies."""
     first, later = split_duplicates(jobs)
-    planned = []
-    for job in first:
-        scaled = Store(store.root, job.scale)
-        if job.cache_only:
-            action = "cached" if not force and _pretraining_cached(job, scaled) else "run"
-        elif not force and scaled.is_done(job.spec, job.seed, count_failed=skip_failed):
-            action = "done"
-        elif not force and scaled.find_training(job.spec, job.seed) is not None:
-            action = "reuse"
-        else:
-            action = "run"
+    planned = [PlannedJob(job, _action(job, store, force, skip_failed)) for job in first]
+    originals = {p.job.name: p.action for p in planned}
+    for job, original in later:
+        action = _action(job, store, force, skip_failed)
+        if action == "run" and originals[original.name] == "run":
+            action = "reuse"  # trained by its original in this call, then copied
         planned.append(PlannedJob(job, action))
-    for job, _original in later:
-        done = not force and Store(store.root, job.scale).is_done(job.spec, job.seed, count_failed=skip_failed)
-        planned.append(PlannedJob(job, "done" if done else "reuse"))
     return planned
+
+
+def _action(job: Job, store: Store, force: bool, skip_failed: bool) -> str:
+    """What :func:`ncactl.protocol.run_locked` does with the job, given what is stored now."""
+    scaled = Store(store.root, job.scale)
+    if job.cache_only:  # a cached pre-training is never recomputed, forced or not (it is deterministic)
+        return "cached" if _pretraining_cached(job, scaled) else "run"
+    if not force and scaled.is_done(job.spec, job.seed, count_failed=skip_failed):
+        return "done"
+    if not force and scaled.find_training(job.spec, job.seed) is not None:
+        return "reuse"
+    return "run"
 
 
 def _trained_runs(store: Store) -> list[dict]:
@@ -68,12 +76,15 @@ def _trained_runs(store: Store) -> list[dict]:
 
 
 def estimate(job: Job, trained: list[dict]) -> Estimate | None:
-    """The median wall time of the stored runs most like ``job`` (module doc), or None when none is."""
+    """The median wall time of the stored runs most like ``job`` (module doc), or None when none is.
+
+    A cache-only pre-training job is priced from pre-training runs only (control ``none``)."""
     spec = job.spec
     same = [r["wall_s"] for r in trained if (r["experiment"], r["variant"]) == (spec.experiment, spec.variant)]
-    if same:
+    if same and not job.cache_only:
         return Estimate(statistics.median(same), len(same), f"{spec.experiment}/{spec.variant}")
-    kind = (spec.env.id, spec.control if spec.stage == "train" else "none", spec.arch, spec.pretrain.method)
+    control = "none" if spec.stage != "train" or job.cache_only else spec.control
+    kind = (spec.env.id, control, spec.arch, spec.pretrain.method)
     for width, what in ((4, ""), (3, ", any pre-training")):
         alike = [r["wall_s"] for r in trained if r["kind"][:width] == kind[:width]]
         if alike:
@@ -114,3 +125,51 @@ def summary_rows(planned: list[PlannedJob], found: dict[str, Estimate | None]) -
                 row["hours"] += guess.seconds / 3600
                 row["source"] = f"median {guess.seconds / 60:.1f} min of {guess.runs} stored {guess.source}"
     return list(rows.values())
+
+
+def plan_lines(names: list[str], experiments: Experiments, options: ProtocolOptions, stage: str | None = None) -> list[str]:
+    """The dry run of ``names`` in one call (so trainings shared between them count once): a header,
+    one line per experiment and variant, and the totals."""
+    jobs = protocol_jobs(experiments, names, options, stage)
+    store = Store(options.results, options.scale)
+    planned = plan(jobs, store, force=options.force, skip_failed=options.skip_failed)
+    rows = summary_rows(planned, estimates(planned, store))
+    width = max((len(r["experiment"] + scale_suffix(r["scale"]) + r["variant"]) for r in rows), default=7) + 3
+    lines = [f"{'experiment / variant':<{width}} {'run':>4} {'reuse':>5} {'done':>5} {'job hours':>9}  estimated from"]
+    for row in rows:
+        label = f"{row['experiment']}{scale_suffix(row['scale'])} / {row['variant']}"
+        hours = f"{row['hours']:.1f}" if row["run"] > row["unestimated"] else "?" if row["run"] else "-"
+        source = row["source"] + (f"; {row['unestimated']} unknown" if row["unestimated"] and row["source"] else "")
+        lines.append(f"{label:<{width}} {row['run']:>4} {row['reuse']:>5} {row['done'] + row['cached']:>5} {hours:>9}  "
+                     f"{source or ('no stored run of this kind' if row['unestimated'] else '')}")
+    total, unknown = sum(r["hours"] for r in rows), sum(r["unestimated"] for r in rows)
+    workers = max(options.workers, 1)
+    lines.append(f"dry run, nothing started: {sum(r['run'] for r in rows)} jobs to run (~{total:.1f} job hours"
+                 f"{f', {unknown} without a stored run to estimate from' if unknown else ''}; about "
+                 f"{total / workers:.1f} h of wall time on {workers} worker(s)), "
+                 f"{sum(r['reuse'] for r in rows)} to copy, {sum(r['done'] + r['cached'] for r in rows)} already done. "
+                 "Estimates are medians of stored runs' wall times, on the machines that ran them.")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``make plan``: the dry run of every experiment of the spec file (or the named ones) in one call."""
+    parser = argparse.ArgumentParser(description="what make reproduce would run, copy or skip, and its estimated cost")
+    parser.add_argument("names", nargs="*", help="experiments (default: every experiment of the file, in its order)")
+    parser.add_argument("--experiments", type=Path, default=Path("experiments.yaml"))
+    parser.add_argument("--scale", default=FULL_SCALE)
+    parser.add_argument("--results", type=Path, default=Path("results"))
+    parser.add_argument("--workers", type=int, default=1)
+    args = parser.parse_args(argv)
+    try:
+        experiments = load_experiments(args.experiments)
+        options = ProtocolOptions(results=args.results, scale=args.scale, workers=args.workers)
+        lines = plan_lines(args.names or experiments.names, experiments, options)
+    except SpecError as error:
+        raise SystemExit(f"error: {error}") from error
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -29,6 +29,7 @@ from ncactl.report.tables import (
     to_markdown,
     write_table,
 )
+from ncactl.report.written import tracking, wrote
 
 __all__ = ["write_report"]
 
@@ -83,10 +84,22 @@ def write_report(
     """
     out = Path(out_dir)
     tables_dir, figures_dir = out / "tables", out / "figures"
-    keep = {Path(path).resolve() for path, _ in extra_figures}  # figures made elsewhere may live in figures/ already
+    tables_dir.mkdir(parents=True, exist_ok=True)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    with tracking() as written:
+        report = _render(out, tables_dir, figures_dir, summaries=summaries, evals=evals, metrics=metrics,
+                         experiments=experiments, lattices=lattices, extra_figures=extra_figures, missing=missing,
+                         notes=notes, findings=findings, validation_stage=validation_stage,
+                         other_scales=other_scales, first_claims=first_claims, n_boot=n_boot, seed=seed)
     for folder in (tables_dir, figures_dir):
-        folder.mkdir(parents=True, exist_ok=True)
-        _clear_rendered(folder, keep)
+        _clear_stale(folder, written)
+    return report
+
+
+def _render(out: Path, tables_dir: Path, figures_dir: Path, *, summaries, evals, metrics, experiments, lattices,
+            extra_figures, missing, notes, findings, validation_stage, other_scales, first_claims, n_boot,
+            seed) -> Path:
+    """REPORT.md and every table and figure it shows (write_report's arguments)."""
     summaries = _frame(summaries)
 
     lines = ["# ncactl reproduction report", ""]
@@ -119,15 +132,16 @@ def write_report(
     return report
 
 
-RENDERED = (".md", ".csv", ".tex", ".png")
-"""The kinds of file a report writes into its tables/ and figures/ folders."""
+RENDERED = re.compile(r"(table|seeds|scales|curves|lattice|pretrain|sensitivity)_.+\.(md|csv|tex|png)|(claims|runs)\.(md|csv|tex)")
+"""The names of the files a report writes into its tables/ and figures/ folders."""
 
 
-def _clear_rendered(folder: Path, keep: set[Path]) -> None:
-    """Remove what an earlier report rendered into ``folder`` (but the files in ``keep``), so a table or
-    figure of an experiment that has no current runs any more does not outlive it."""
+def _clear_stale(folder: Path, written: set[Path]) -> None:
+    """After a render, remove the report-named files of ``folder`` it did not write, so a table or
+    figure of an experiment that has no current runs any more does not outlive it. Files of other
+    names (an Ising figure made by ``ncactl criticality ising``, a user's notes) are never touched."""
     for path in folder.iterdir():
-        if path.is_file() and path.suffix in RENDERED and path.resolve() not in keep:
+        if path.is_file() and RENDERED.fullmatch(path.name) and path.resolve() not in written:
             path.unlink()
 
 
@@ -458,7 +472,7 @@ def _extra_section(extra: Sequence[tuple[Path, str]], out: Path, figures_dir: Pa
             target = figures_dir / path.name
             if path.resolve() != target.resolve():
                 shutil.copyfile(path, target)
-            path = target
+            path = wrote(target)
         rel = Path(os.path.relpath(path.resolve(), out.resolve())).as_posix()
         lines += [f"![{caption}]({rel})", "", f"*Figure: {caption}*", ""]
     return lines

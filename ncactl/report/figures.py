@@ -16,6 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ncactl.report.stats import bootstrap_band
+from ncactl.report.written import wrote
 
 __all__ = [
     "budget_fraction",
@@ -36,7 +37,7 @@ def _save(fig: Figure, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
     fig.savefig(path, dpi=_DPI, metadata=_PNG_METADATA)
-    return path
+    return wrote(path)
 
 
 def _runs(n: int) -> str:

@@ -16,6 +16,7 @@ import pandas as pd
 from ncactl.env_facts import CARTPOLE, ENV_INFO, LUNARLANDER
 from ncactl.report.paper import paper_row
 from ncactl.report.stats import bootstrap_ci, iqm, percent
+from ncactl.report.written import wrote
 
 __all__ = [
     "TABLE_COLUMNS",
@@ -286,6 +287,8 @@ def write_table(
     paths["md"].write_text(to_markdown(df), encoding="utf-8")
     df.to_csv(paths["csv"], index=False, float_format="%.6g", lineterminator="\n")
     paths["tex"].write_text(to_latex(df, caption=caption, label=f"tab:{name}"), encoding="utf-8")
+    for path in paths.values():
+        wrote(path)
     return paths
 
 
