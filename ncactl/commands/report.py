@@ -6,6 +6,8 @@ skipped; missing runs, and stale ones (spec or code changed since they ran), are
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pandas as pd
@@ -100,25 +102,32 @@ def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tup
     return pd.Series(current, index=frame.index, dtype=bool), lines
 
 
+@contextmanager
+def _readme_errors(readme: Path) -> Iterator[None]:
+    """The README-block errors of :func:`readme_target` and :func:`copy_claims`, said as StoreError."""
+    try:
+        yield
+    except FileNotFoundError as error:
+        raise StoreError(f"no file {error.filename or readme} to copy the claims table from or into") from error
+    except ValueError as error:
+        raise StoreError(f"{readme}: {error} to copy the claims table into") from error
+
+
 def readme_target(readme: Path) -> None:
     """Check, before a report is rendered, that ``readme`` has the claims block :func:`copy_claims` fills.
 
     Raises:
         StoreError: ``readme`` is missing or has no single ``<!-- claims:begin -->`` ... ``<!-- claims:end -->`` block.
     """
-    try:
+    with _readme_errors(readme):
         check(readme, "claims")
-    except FileNotFoundError as error:
-        raise StoreError(f"no file {readme} to copy the claims table into") from error
-    except ValueError as error:
-        raise StoreError(f"{readme}: {error} to copy the claims table into") from error
 
 
 def copy_claims(report: Path, readme: Path) -> None:
     """Put the claims table of the report in folder ``report`` into ``readme``'s ``claims`` block
-    (StoreError as :func:`readme_target` says)."""
-    readme_target(readme)
-    splice_file(readme, "claims", report / "tables" / "claims.md")
+    (StoreError as :func:`readme_target` says; nothing is written then)."""
+    with _readme_errors(readme):
+        splice_file(readme, "claims", report / "tables" / "claims.md")
 
 
 def scales_with_runs(root: Path) -> dict[str, int]:

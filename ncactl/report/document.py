@@ -87,48 +87,37 @@ def write_report(
     tables_dir.mkdir(parents=True, exist_ok=True)
     figures_dir.mkdir(parents=True, exist_ok=True)
     with tracking() as written:
-        report = _render(out, tables_dir, figures_dir, summaries=summaries, evals=evals, metrics=metrics,
-                         experiments=experiments, lattices=lattices, extra_figures=extra_figures, missing=missing,
-                         notes=notes, findings=findings, validation_stage=validation_stage,
-                         other_scales=other_scales, first_claims=first_claims, n_boot=n_boot, seed=seed)
+        summaries = _frame(summaries)
+
+        lines = ["# ncactl reproduction report", ""]
+        if notes:
+            lines += [notes.strip(), ""]
+        lines += _claims_section(summaries, tables_dir, first_claims, n_boot=n_boot, seed=seed)
+        lines += _glossary(n_boot=n_boot, seed=seed)
+        if findings:
+            lines += [findings.strip(), ""]
+        lines += _overview(summaries, experiments, tables_dir)
+        for name, info in experiments.items():
+            lines += _experiment_section(
+                name,
+                info,
+                summaries,
+                evals,
+                tables_dir,
+                figures_dir,
+                validation_stage=validation_stage,
+                n_boot=n_boot,
+                seed=seed,
+            )
+        lines += _scales_section(summaries, other_scales or {}, experiments, tables_dir, n_boot=n_boot, seed=seed)
+        lines += _pretrain_section(metrics, summaries, figures_dir)
+        lines += _lattice_section(lattices, experiments, figures_dir)
+        lines += _extra_section(extra_figures, out, figures_dir)
+        lines += _missing_section(summaries, experiments, missing)
+        report = out / "REPORT.md"
+        report.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
     for folder in (tables_dir, figures_dir):
         _clear_stale(folder, written)
-    return report
-
-
-def _render(out: Path, tables_dir: Path, figures_dir: Path, *, summaries, evals, metrics, experiments, lattices,
-            extra_figures, missing, notes, findings, validation_stage, other_scales, first_claims, n_boot,
-            seed) -> Path:
-    """REPORT.md and every table and figure it shows (write_report's arguments)."""
-    summaries = _frame(summaries)
-
-    lines = ["# ncactl reproduction report", ""]
-    if notes:
-        lines += [notes.strip(), ""]
-    lines += _claims_section(summaries, tables_dir, first_claims, n_boot=n_boot, seed=seed)
-    lines += _glossary(n_boot=n_boot, seed=seed)
-    if findings:
-        lines += [findings.strip(), ""]
-    lines += _overview(summaries, experiments, tables_dir)
-    for name, info in experiments.items():
-        lines += _experiment_section(
-            name,
-            info,
-            summaries,
-            evals,
-            tables_dir,
-            figures_dir,
-            validation_stage=validation_stage,
-            n_boot=n_boot,
-            seed=seed,
-        )
-    lines += _scales_section(summaries, other_scales or {}, experiments, tables_dir, n_boot=n_boot, seed=seed)
-    lines += _pretrain_section(metrics, summaries, figures_dir)
-    lines += _lattice_section(lattices, experiments, figures_dir)
-    lines += _extra_section(extra_figures, out, figures_dir)
-    lines += _missing_section(summaries, experiments, missing)
-    report = out / "REPORT.md"
-    report.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
     return report
 
 

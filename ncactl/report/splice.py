@@ -47,5 +47,4 @@ def check(path: Path, name: str) -> None:
 
 def splice_file(path: Path, name: str, source: Path) -> None:
     """Replace block ``name`` of ``path`` by the text of the file ``source`` (FileNotFoundError if either is missing)."""
-    check(path, name)
     splice(path, name, source.read_text(encoding="utf-8"))
