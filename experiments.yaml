@@ -111,11 +111,7 @@ variants:
   mlp-eps750: {<<: *mlp, ddqn: {eps_steps: 750}}
   mlp-early-fraction0: {<<: *mlp, ddqn: {early_fraction: 0.0}}
   mlp-weight-decay0: {<<: *mlp, ddqn: {weight_decay: 0.0}}
-  implicit-reward-env: {<<: *implicit, ddqn: {reward: env}, nca: {q_scale: 50.0}}   # with its own q_scale (Q <= 100)
   implicit-gamma0.95: {<<: *implicit, ddqn: {gamma: 0.95}}
-  implicit-batch32: {<<: *implicit, ddqn: {batch: 32}}
-  implicit-tau0.01: {<<: *implicit, ddqn: {tau: 0.01}}
-  implicit-pool: {<<: *implicit, ddqn: {lattice_regime: pool}}   # CODE_VERSION 0.2.0-0.3.0: the learning lattices written back too
   implicit-persistent: {<<: *implicit, ddqn: &persistent {lattice_regime: persistent, next_lattice: after}}
   # ours: what the persistent regime costs, two cheaper points (a full-scale persistent seed is ~70 min on one core):
   # a quarter of the batch, and half the NCA steps per environment step (the lattice now carries its state between them)
@@ -156,9 +152,6 @@ variants:
   # (carried-lattice output std 0.0097 against 0.48 after implicit; docs/training-loop.md, session 20)
   explicit-target-persistent: {control: ddqn, pretrain: *explicit_target, ddqn: *persistent}
   explicit-target-persistent-batch32: {control: ddqn, pretrain: *explicit_target, ddqn: {<<: *persistent, batch: 32}}   # the cheaper batch
-  implicit-lattices1: {<<: *implicit, ddqn: {lattices: 1}}
-  implicit-q-scale5: {<<: *implicit, nca: {q_scale: 5.0}}
-  implicit-dueling: {<<: *implicit, nca: {q_readout: dueling}}   # value at q_scale, action gap at advantage_scale 5
   # ours: advantage learning (alpha 0.9: action gap ~10x); the NCA did not resolve the failure reward's gap (0.5-1% of Q)
   # by MSE in distillation, and did once the loss was on the gap alone (docs/training-loop.md)
   mlp-advantage0.9: {<<: *mlp, ddqn: {advantage_learning: 0.9}}
@@ -171,7 +164,6 @@ variants:
   # gap weighted 1e4 against the value: in distillation the NCA learned the teacher's policy only with the loss on the
   # gap (agreement 0.77-0.85 against 0.44-0.50 for MSE on Q; docs/training-loop.md)
   mlp-all-actions: {<<: *mlp, ddqn: {backup: all-actions, gap_weight: 1.0e+4}}
-  implicit-all-actions: {<<: *implicit, ddqn: {backup: all-actions, gap_weight: 1.0e+4}}
   # ours: n-step backups (ddqn.n_step, docs/method.md section 4) against the slow credit assignment of a cart drift
   mlp-n-step3: {<<: *mlp, ddqn: {n_step: 3}}
   mlp-n-step5: {<<: *mlp, ddqn: {n_step: 5}}
@@ -229,24 +221,29 @@ experiments:
     table: "ours"
     title: the loop's open settings one at a time around the defaults (DDQN, CartPole; mlp control, new + implicit, new + explicit-target)
     variants: [mlp, mlp-reward-env, mlp-gamma0.95, mlp-gamma0.995, mlp-batch32, mlp-batch256, mlp-tau0.01, mlp-learning-starts1000,
-               mlp-eps750, mlp-early-fraction0, mlp-weight-decay0,
-               implicit, implicit-reward-env, implicit-gamma0.95, implicit-batch32, implicit-tau0.01, implicit-pool, implicit-persistent,
-               implicit-persistent-batch32, implicit-persistent-steps12,
-               implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
-               implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01,
-               implicit-persistent-batch32-early0, implicit-persistent-batch32-recent,
-               implicit-persistent-batch32-burnin8, implicit-persistent-batch32-lattices1, implicit-persistent-batch64-lattices1,
-               implicit-persistent-batch32-wide, implicit-persistent-batch32-lattices4,
-               explicit-target-persistent, explicit-target-persistent-batch32, es-explicit-target-literal,
-               implicit-lattices1, implicit-q-scale5, implicit-dueling, mlp-advantage0.9, implicit-advantage0.9,
-               mlp-reward-centred, mlp-centred-gamma0.95, mlp-all-actions, implicit-all-actions, mlp-n-step3, mlp-n-step5]
+               mlp-eps750, mlp-early-fraction0, mlp-weight-decay0, mlp-advantage0.9, mlp-reward-centred, mlp-centred-gamma0.95,
+               mlp-all-actions, mlp-n-step3, mlp-n-step5,
+               implicit, implicit-persistent, implicit-persistent-batch32, implicit-persistent-batch32-lattices1,
+               implicit-persistent-batch32-recent, explicit-target-persistent-batch32, es-explicit-target-literal]
     baselines: [mlp, implicit]
-    overrides:
+    overrides: &screen_loop
       seeds: 3                     # ours: the issue's 3 seeds per point; a screen, not a protocol
       control: ddqn
       # the screen's reference loop: the defaults of CODE_VERSION 0.4.0 (acting regime, batch 128), around which its
       # variants change one setting; the persistent regime at batch 32, the defaults now, is its variant implicit-persistent-batch32
       ddqn: *acting_loop
+  screens:
+    table: "ours"
+    title: one-seed screens of the NCA's loop around the defaults (DDQN, CartPole, new + implicit or explicit-target; seed 0 only)
+    # ours: the points sessions 20-24 screened at one seed (a ~20-80 min NCA job each), kept apart from `sensitivity`'s
+    # three-seed points so that a reproduction does not spend ~25 job hours turning exploration into protocol; baseline: the defaults
+    variants: [implicit-persistent-batch32, implicit, implicit-gamma0.95, implicit-advantage0.9, implicit-persistent-steps12,
+               explicit-target-persistent, implicit-persistent-batch32-centred, implicit-persistent-batch32-gamma0.995,
+               implicit-persistent-batch32-lr3e-4, implicit-persistent-batch32-tau0.01, implicit-persistent-batch32-early0,
+               implicit-persistent-batch32-burnin8, implicit-persistent-batch32-wide, implicit-persistent-batch32-lattices4,
+               implicit-persistent-batch64-lattices1]
+    baselines: [implicit-persistent-batch32]
+    overrides: {<<: *screen_loop, seeds: 1}   # sensitivity's loop, so that each point's training is the one sensitivity stored
   lunarlander:
     table: "Figs. 19-20"
     title: DDQN vs ES on LunarLander-v3, 3x budget (explicit pre-training)

@@ -451,6 +451,48 @@ def sync(results: ResultsOpt = Path("results"), mlflow_uri: MlflowOpt = None,
                   soft_wrap=True, highlight=False)
 
 
+@app.command()
+def prune(names: Annotated[list[str] | None, typer.Argument(metavar="[EXPERIMENT]...", help="experiments whose stale runs to remove (default: every experiment)")] = None,
+          scale: ScaleOpt = FULL_SCALE, experiments: ExperimentsOpt = Path("experiments.yaml"),
+          results: ResultsOpt = Path("results"),
+          yes: Annotated[bool, typer.Option("--yes", help="remove them (default: list them, remove nothing)")] = False) -> None:
+    """List, and with --yes remove, the stored runs that the report leaves out as stale.
+
+    Stale: the run's experiment or variant is no longer in experiments.yaml, or its spec or code
+    version is not the current one. Without --yes nothing is removed. Current runs, failed ones
+    included, are never touched, nor the pre-training cache or the MLflow mirror. Committed runs
+    stay readable in git history. Examples: `ncactl prune`, `ncactl prune sensitivity --yes`.
+    """
+    from ncactl.commands.prune import remove, stale_folders
+
+    try:
+        specs = load_experiments(experiments)
+        if scale not in specs.scale_names:
+            raise SpecError(f"unknown scale {scale!r}; known: {', '.join(specs.scale_names)}")
+        if not results.is_dir():
+            raise StoreError(f"no results directory {results}")
+        store = Store(results, scale)
+        if names:
+            stored = {(store.manifest(f) or {}).get("experiment") for f in store.run_folders()}
+            unknown = [n for n in names if n not in specs.names and n not in stored]
+            if unknown:
+                raise SpecError(f"unknown experiment {unknown[0]!r}: neither in {experiments} nor stored at scale {scale}")
+        stale = stale_folders(store, specs, names or None)
+        if yes:
+            ensure_writable_folder(store.runs, f"results directory {results} is not writable")
+    except (SpecError, StoreError) as error:
+        fail(str(error))
+    for run in stale:
+        console.print(f"{run.folder.relative_to(store.runs)}: {run.why}", highlight=False, soft_wrap=True)
+    if not yes:
+        console.print(f"{len(stale)} stale run folders at scale {scale}; nothing removed (--yes removes them)", highlight=False)
+        return
+    removed, busy = remove(store, stale)
+    for folder in busy:
+        console.print(f"[yellow]left in place, a job is writing it now:[/] {folder}")
+    console.print(f"{removed} stale run folders removed at scale {scale}", highlight=False)
+
+
 @criticality_app.command("reach")
 def reach(run: Annotated[str, typer.Argument(help="a run folder (a pre-training or a control run), or a run id")],
           samples: Annotated[int, typer.Option("--samples", min=16, help="random observations (fresh lattices)")] = 512,

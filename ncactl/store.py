@@ -420,14 +420,17 @@ class Store:
         return final
 
     def find_training(self, spec: RunSpec, seed: int) -> Path | None:
-        """A finished (done) run folder of this scale with the same training, or None."""
+        """A finished (done) run folder of this scale with the same training, or None: the one that
+        trained it, else a copy of it (whose source was since rerun or removed; it holds the same files)."""
         key = training_key(spec, seed)
+        copies = []
         for folder in self.run_folders():
             manifest = self.manifest(folder)
-            if manifest and manifest.get("training_key") == key and manifest.get("status") == "done" \
-                    and not manifest.get("reused_from"):
-                return folder
-        return None
+            if manifest and manifest.get("training_key") == key and manifest.get("status") == "done":
+                if not manifest.get("reused_from"):
+                    return folder
+                copies.append(folder)
+        return copies[0] if copies else None
 
     def reuse_run(self, spec: RunSpec, seed: int, source: Path, started: float) -> Path:
         """Commit this job's run folder as a copy of ``source`` (the same training, stored under
@@ -438,9 +441,11 @@ class Store:
         shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("spec.json", "manifest.json", ".*"))
         write_json(spec.model_dump(mode="json"), tmp / "spec.json")
         manifest = dict(self.manifest(source) or {})
+        trained = {"source_started": manifest.get("started"), "source_finished": manifest.get("finished")}
+        if manifest.get("reused_from"):  # a copy of a copy: the times stay the training's
+            trained = {name: manifest.get(name) for name in trained}
         manifest.update(run_id=run_id(spec, seed), experiment=spec.experiment, variant=spec.variant,
-                        reused_from=str(source.relative_to(self.runs)), source_started=manifest.get("started"),
-                        source_finished=manifest.get("finished"), started=started, finished=time.time(),
+                        reused_from=str(source.relative_to(self.runs)), **trained, started=started, finished=time.time(),
                         command=sys.argv, reused_by_commit=git_commit())  # wall_s stays the training's
         write_json(manifest, tmp / "manifest.json")
         self._replace(final, tmp)
@@ -479,6 +484,22 @@ class Store:
             finally:
                 lock.release()
         return removed
+
+    def remove_run(self, folder: Path) -> bool:
+        """Remove a committed run folder (moved aside first, so a crash leaves a leftover that
+        :meth:`clean_partial` removes, never half a folder); False when a job is writing it now."""
+        lock = self._writer_lock(folder)
+        try:
+            lock.acquire(timeout=0)
+        except filelock.Timeout:
+            return False
+        try:
+            trash = temporary_sibling(folder, "trash")
+            os.replace(folder, trash)
+            shutil.rmtree(trash, ignore_errors=True)
+            return True
+        finally:
+            lock.release()
 
     def _writer_lock(self, final: Path) -> filelock.FileLock:
         """The lock that a writer of ``final`` (a run folder or a cache entry) holds while writing it."""

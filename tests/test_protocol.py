@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -394,6 +395,28 @@ def test_a_training_shared_by_two_experiments_runs_once_and_is_copied(tiny_file:
     assert store.manifest(copy)["source_finished"] == source["finished"] > manifest["source_finished"]  # recopied
     again = run_jobs(expand(experiments, ["table2"], scale="full", seed=0, variants=["new"]), store, force=True)
     assert again.count("done") == 1  # forced on its own, it trains
+
+
+def test_a_copy_is_copied_on_when_the_training_it_came_from_is_gone(tmp_path: Path) -> None:
+    """table2/new is a copy of table3/implicit; with table3/implicit removed (rerun under another
+    spec, say), a third experiment of the same training copies the copy and keeps the training's times."""
+    path = tmp_path / "experiments.yaml"
+    path.write_text(yaml.safe_dump(deep_merge(TINY_FILE, {"experiments": {"again": {"variants": ["new"]}}})))
+    experiments = load_experiments(path)
+    store = Store(tmp_path / "results")
+    pair = expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"]) + \
+        expand(experiments, ["table2"], scale="full", seed=0, variants=["new"])
+    assert sorted(o.status for o in run_jobs(pair, store).outcomes) == ["done", "reused"]
+    first_copy = store.manifest(store.run_dir("table2", "new", 0))
+    shutil.rmtree(store.run_dir("table3", "implicit", 0))
+    outcome = run_jobs(expand(experiments, ["again"], scale="full", seed=0), store)
+    assert outcome.count("reused") == 1
+    second_copy = store.manifest(store.run_dir("again", "new", 0))
+    assert second_copy["reused_from"] == "experiment=table2/variant=new/seed=0"
+    assert (second_copy["source_started"], second_copy["source_finished"]) == \
+        (first_copy["source_started"], first_copy["source_finished"])
+    pd.testing.assert_frame_equal(read_run(store.run_dir("again", "new", 0))["evals"],
+                                  read_run(store.run_dir("table2", "new", 0))["evals"])
 
 
 def test_jobs_are_seed_major_so_a_partial_protocol_has_every_variant(tiny_file: Path) -> None:

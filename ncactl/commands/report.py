@@ -85,21 +85,26 @@ def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tup
         (bool Series over ``frame``'s rows, True = current; one line per stale run).
     """
     current, lines = [], []
-    scale_option = "" if scale == FULL_SCALE else f" --scale {scale}"
     for row in frame.itertuples(index=False):
-        where = f"`{row.experiment}` / `{row.variant}` / seed {row.seed}"
-        try:
-            expected = run_id(experiments.resolve(row.experiment, row.variant, scale), int(row.seed))
-        except SpecError:
-            current.append(False)
-            lines.append(f"{where}: stale, no longer in experiments.yaml (left out)")
-            continue
-        current.append(row.run_id == expected)
-        if not current[-1]:
-            lines.append(f"{where}: stale, its spec or code version differs from the current one "
-                         f"(left out; rerun with `ncactl train {row.experiment} --variant {row.variant} "
-                         f"--seed {row.seed}{scale_option}`, which reruns it)")
+        why = staleness(row.experiment, row.variant, int(row.seed), row.run_id, experiments, scale)
+        current.append(why is None)
+        if why is not None:
+            lines.append(f"`{row.experiment}` / `{row.variant}` / seed {row.seed}: {why}")
     return pd.Series(current, index=frame.index, dtype=bool), lines
+
+
+def staleness(experiment: str, variant: str, seed: int, stored_id: str, experiments: Experiments,
+              scale: str) -> str | None:
+    """Why a stored run is stale (None: it is current), as :func:`stale_runs` says it."""
+    try:
+        expected = run_id(experiments.resolve(experiment, variant, scale), seed)
+    except SpecError:
+        return "stale, no longer in experiments.yaml (left out)"
+    if stored_id == expected:
+        return None
+    scale_option = "" if scale == FULL_SCALE else f" --scale {scale}"
+    return (f"stale, its spec or code version differs from the current one (left out; rerun with "
+            f"`ncactl train {experiment} --variant {variant} --seed {seed}{scale_option}`, which reruns it)")
 
 
 @contextmanager
