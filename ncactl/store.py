@@ -723,6 +723,7 @@ def summary_row(manifest: dict) -> dict[str, Any]:
             "seed": manifest["seed"], "status": manifest["status"],
             "reason": manifest.get("reason", ""), "wall_s": manifest.get("wall_s"),
             "git_commit": manifest.get("git_commit"), "run_id": manifest.get("run_id"),
+            "training_key": manifest.get("training_key"),
             "reused": bool(manifest.get("reused_from")), **manifest.get("summary", {})}
 
 

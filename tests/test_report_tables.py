@@ -347,6 +347,23 @@ def test_job_hours_count_a_copied_run_only_where_it_ran(tmp_path):
     assert table.loc["all", "done"] == 5 and table.loc["all", "variants"] == 2 + 2 + 1 + 1
 
 
+def test_job_hours_count_the_first_copy_of_a_training_no_stored_run_trained(tmp_path):
+    """Two copies of a training whose source is gone (rerun under another spec): its hours count
+    once, in the first copy by experiment; a copy whose training is stored counts none."""
+    store = _store()
+    runs = store["summaries"].assign(wall_s=[3600.0, 1800.0, 7200.0, 360.0], reused=False,
+                                     training_key=["k1", "k2", "k3", "k4"])
+    orphans = runs.iloc[[0, 0]].assign(experiment=["t3", "t1"], variant="standard", seed=[5, 6], reused=True,
+                                       training_key="gone", wall_s=900.0)
+    copy = runs.iloc[[2]].assign(experiment="t3", variant="standard", seed=0, reused=True)
+    store["summaries"] = pd.concat([runs, orphans, copy], ignore_index=True)
+    write_report(tmp_path / "report", **store)
+    hours = pd.to_numeric(pd.read_csv(tmp_path / "report" / "tables" / "runs.csv").set_index("experiment")["job hours"])
+    assert hours["t1"] == pytest.approx(3.6 + 0.25)  # its own runs and the first orphan copy (t1 < t3)
+    assert hours["t3"] == pytest.approx(0.0)
+    assert hours["all"] == pytest.approx(3.85)
+
+
 def test_a_note_shared_by_several_variants_is_written_once_naming_them_all():
     from ncactl.report.document import _paper_notes
     runs = pd.DataFrame([_run("s", "mlp", 0, 900.0, True, True, arch="mlp"),

@@ -183,6 +183,7 @@ def _glossary(*, n_boot: int, seed: int) -> list[str]:
 
 
 def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], tables_dir: Path) -> list[str]:
+    summaries = summaries.assign(counted=_counted(summaries))
     rows = []
     for name, info in experiments.items():
         seeds = info.get("seeds")
@@ -202,7 +203,8 @@ def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], table
         "",
         "job hours: the summed wall time of the jobs that ran under the experiment, pre-training "
         "included. A run copied from an identical training of another experiment counts as a run "
-        "of both, but its hours count only where it ran. Jobs shared the machine's cores, so this "
+        "of both, but its hours count only where it ran (or, where no stored run trained it any more, in "
+        "its first copy). Jobs shared the machine's cores, so this "
         "is wall time, not core time.",
         "",
         to_markdown(df),
@@ -215,11 +217,25 @@ def _run_counts(runs: pd.DataFrame) -> dict:
             "job hours": _job_hours(runs)}
 
 
+def _counted(runs: pd.DataFrame) -> pd.Series:
+    """Whose wall time the job hours count: every run that trained, and of the copies of a training
+    no stored run trained (its source rerun under another spec, or removed), the first."""
+    if "reused" not in runs:
+        return pd.Series(True, index=runs.index)
+    copied = runs["reused"].fillna(False).astype(bool)
+    if "training_key" not in runs:
+        return ~copied
+    keys = runs["training_key"]
+    orphans = copied & ~keys.isin(set(keys[~copied].dropna())) & keys.notna()
+    first = runs[orphans].sort_values(["experiment", "variant", "seed"]).drop_duplicates("training_key").index
+    return ~copied | runs.index.isin(first)
+
+
 def _job_hours(runs: pd.DataFrame) -> float:
-    """Summed wall time in hours of the runs that are not copies; NaN when none or any is unknown."""
+    """Summed wall time in hours of the counted runs (:func:`_counted`); NaN when none or any is unknown."""
     if len(runs) == 0 or "wall_s" not in runs:
         return math.nan
-    ran = runs[~runs["reused"].fillna(False).astype(bool)] if "reused" in runs else runs
+    ran = runs[runs["counted"]] if "counted" in runs else runs
     wall = pd.to_numeric(ran["wall_s"], errors="coerce")
     return math.nan if wall.isna().any() else float(wall.sum()) / 3600
 
