@@ -250,7 +250,11 @@ experiments:
     variants: [ddqn, es, ddqn-explicit-target, es-explicit-target]
     overrides:
       env: {id: LunarLander-v3}
-      pretrain: {method: explicit}
+      # ours: one pre-training attempt per seed (attempts: 1, not 3): the thesis's explicit reading failed every attempt
+      # at the CartPole lattice (11 of 11, seeds 0-3, session 26; ~13 min each), an attempt at 10 x 10 costs ~1.6x one at
+      # 8 x 8 (the cells), and three would spend ~10 job hours to measure the same failure rate; explicit-target passed its
+      # first attempt in 10 of 10 seeds here (pretraining-lunarlander), so its rows do not change
+      pretrain: {method: explicit, attempts: 1}
       ddqn: {steps: 10500, reward: env}   # paper: 3x the CartPole budget; the environment's shaped reward
       nca: {height: 10, width: 10, q_scale: 50.0}   # ours: 8 input cells + 4 output cells need a wider ring; Q of +-100s
       es: {generations: 150}         # paper: 3x
