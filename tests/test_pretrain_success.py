@@ -15,6 +15,7 @@ from ncactl import pretrain_success
 from ncactl.nca import build_nca
 from ncactl.pretrain_success import judge, measure, record_measures
 from ncactl.protocol import Job, PretrainingFailed, gate
+from ncactl.report.claims import GATE_FAILURE
 from ncactl.seeding import attempt_seed
 from ncactl.specs import deep_merge
 from ncactl.store import Store, pretrain_key, run_id
@@ -170,7 +171,7 @@ def test_a_failed_gate_stores_a_failed_run_with_its_reason_and_exits_1(tmp_path:
     store = Store(results)
     [folder] = store.run_folders()
     manifest = store.manifest(folder)
-    assert manifest["status"] == "failed" and "PretrainingFailed" in manifest["reason"]
+    assert manifest["status"] == "failed" and manifest["reason"].startswith(GATE_FAILURE)  # as the claims table reads it
     assert "reach" in manifest["reason"]
     summary = manifest["summary"]
     assert summary["pretrain_attempts"] == 2 and summary["pretrain_succeeded"] is False

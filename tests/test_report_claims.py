@@ -44,6 +44,17 @@ def test_failed_runs_and_other_experiments_do_not_count() -> None:
     assert claims_table(pd.concat([frame, other]), claims=BEATS)["verdict"].tolist() == ["not run"]
 
 
+def test_failed_runs_of_a_compared_variant_are_named_with_why() -> None:
+    frame = runs("tx", {"a": [900, 950, 1000], "b": [100, 120, 140]})
+    frame["reason"] = ""
+    frame.loc[frame["variant"] == "a", ["status", "reason"]] = ["failed", "PretrainingFailed: no pre-training attempt of 3 passed"]
+    frame.loc[2, "status"] = "done"
+    frame.loc[(frame["variant"] == "b") & (frame["seed"] == 0), ["status", "reason"]] = ["failed", "TrainingDiverged: loss nan"]
+    [ours] = claims_table(frame, claims=BEATS)["ours (95% CI)"].tolist()
+    assert ours == "1 and 2 done runs (a: 2 failed, no pre-training attempt passed the success test; b: 1 failed)"
+    assert "failed" not in claims_table(runs("tx", {"a": [1, 2], "b": [3, 4]}), claims=BEATS)["ours (95% CI)"].iloc[0]
+
+
 def test_the_difference_interval_holds_the_difference_and_is_seeded() -> None:
     a, b = np.array([900.0, 950, 1000, 1050]), np.array([100.0, 120, 140, 160])
     diff, low, high = difference_ci(a, b, 2000, 0)

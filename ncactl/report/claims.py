@@ -83,7 +83,8 @@ VERDICT_RULE = (
     "does not, across 0 is inconclusive; 'viable alternative' replicates when the interval holds 0 and "
     "both succeed in at least half their runs; 'prone to failure' compares pre-training success rates; "
     "'never reaches' counts runs whose best validation reached the success score. Fewer than two done "
-    "runs of a compared variant: not run."
+    "runs of a compared variant: not run. Runs of a compared variant stored as failed are counted beside the "
+    "numbers, with why (for an explicit row: no pre-training attempt passed the success test)."
 )
 
 
@@ -97,12 +98,29 @@ def claims_table(summaries: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0,
     """
     rows = []
     for claim in claims:
-        runs = summaries[(summaries["experiment"] == claim.experiment) & (summaries["status"] == "done")] \
-            if len(summaries) else summaries
+        mine = summaries[summaries["experiment"] == claim.experiment] if len(summaries) else summaries
+        runs = mine[mine["status"] == "done"] if len(mine) else mine
         ours, verdict = _CHECKS[claim.kind](claim, runs, n_boot, seed)
+        ours += _failures(claim, mine[mine["status"] == "failed"] if len(mine) else mine)
         rows.append({"claim": claim.text, "thesis": claim.thesis, "ours (95% CI)": ours, "verdict": verdict,
                      "source": f"{claim.source} (`{claim.experiment}`)"})
     return pd.DataFrame(rows, columns=["claim", "thesis", "ours (95% CI)", "verdict", "source"])
+
+
+GATE_FAILURE = "PretrainingFailed"
+"""The reason's prefix of a run stored as failed because no pre-training attempt passed (docs/method.md section 3)."""
+
+
+def _failures(claim: Claim, failed: pd.DataFrame) -> str:
+    """" (a: 3 failed, no pre-training attempt passed the success test)", or "" when no compared run failed."""
+    parts = []
+    why = failed["reason"] if "reason" in failed else pd.Series("", index=failed.index)
+    for variant in dict.fromkeys(v for v in (claim.a, claim.b) if v):
+        reasons = why[failed["variant"] == variant].fillna("").astype(str) if len(failed) else []
+        if len(reasons):
+            gated = all(reason.startswith(GATE_FAILURE) for reason in reasons)
+            parts.append(f"{variant}: {len(reasons)} failed" + (", no pre-training attempt passed the success test" if gated else ""))
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 def beside_first(table: pd.DataFrame, first: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.DataFrame:
