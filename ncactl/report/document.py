@@ -208,7 +208,16 @@ def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], table
         "is wall time, not core time.",
         "",
         to_markdown(df),
+        *_machine_hours(float(df["job hours"].iloc[-1])),
     ]
+
+
+def _machine_hours(job_hours: float) -> list[str]:
+    """The whole store's cost in machine hours, as ``make reproduce`` runs it (two jobs on two cores)."""
+    if not math.isfinite(job_hours):
+        return []
+    return ["", f"All stored runs: {job_hours:.1f} job hours, about {job_hours / 2:.1f} machine hours on a 2-core "
+                "machine running two jobs at a time (`make reproduce`'s WORKERS=2)."]
 
 
 def _run_counts(runs: pd.DataFrame) -> dict:
