@@ -344,7 +344,7 @@ def test_job_hours_count_a_copied_run_only_where_it_ran(tmp_path):
     assert hours["t3"] == pytest.approx(0.0)  # listed first, but its run is a copy of t1's
     assert math.isnan(hours["t4"]) and math.isnan(hours["t5"])  # no runs; a run of unknown wall time
     assert math.isnan(hours["all"])
-    assert "All stored runs:" not in (tmp_path / "report" / "REPORT.md").read_text()  # an unknown wall time: no total
+    assert "All current runs:" not in (tmp_path / "report" / "REPORT.md").read_text()  # an unknown wall time: no total
     assert table.loc["all", "done"] == 5 and table.loc["all", "variants"] == 2 + 2 + 1 + 1
 
 
@@ -364,7 +364,7 @@ def test_job_hours_count_the_first_copy_of_a_training_no_stored_run_trained(tmp_
     assert hours["t3"] == pytest.approx(0.0)
     assert hours["all"] == pytest.approx(3.85)
     report = (tmp_path / "report" / "REPORT.md").read_text()
-    assert "All stored runs: 3.9 job hours, about 1.9 machine hours on a 2-core machine" in report
+    assert "All current runs: 3.9 job hours, about 1.9 machine hours on a 2-core machine" in report
 
 
 def test_a_note_shared_by_several_variants_is_written_once_naming_them_all():

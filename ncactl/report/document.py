@@ -213,10 +213,10 @@ def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], table
 
 
 def _machine_hours(job_hours: float) -> list[str]:
-    """The whole store's cost in machine hours, as ``make reproduce`` runs it (two jobs on two cores)."""
+    """The current runs' cost in machine hours, as ``make reproduce`` runs it (two jobs on two cores)."""
     if not math.isfinite(job_hours):
         return []
-    return ["", f"All stored runs: {job_hours:.1f} job hours, about {job_hours / 2:.1f} machine hours on a 2-core "
+    return ["", f"All current runs: {job_hours:.1f} job hours, about {job_hours / 2:.1f} machine hours on a 2-core "
                 "machine running two jobs at a time (`make reproduce`'s WORKERS=2)."]
 
 
