@@ -459,38 +459,51 @@ def prune(names: Annotated[list[str] | None, typer.Argument(metavar="[EXPERIMENT
     """List, and with --yes remove, the stored runs that the report leaves out as stale.
 
     Stale: the run's experiment or variant is no longer in experiments.yaml, or its spec or code
-    version is not the current one. Without --yes nothing is removed. Current runs, failed ones
-    included, are never touched, nor the pre-training cache or the MLflow mirror. Committed runs
-    stay readable in git history. Examples: `ncactl prune`, `ncactl prune sensitivity --yes`.
+    version is not the current one. Kept all the same: a folder whose manifest cannot be read, and
+    one holding a training that a current job copies and no current run holds. Current runs,
+    failed ones included, are never touched, nor the pre-training cache or the MLflow mirror.
+    Committed runs stay readable in git history. Examples: `ncactl prune`, `ncactl prune sensitivity --yes`.
     """
     from ncactl.commands.prune import remove, stale_folders
+    from ncactl.store import folder_parts
 
     try:
         specs = load_experiments(experiments)
-        if scale not in specs.scale_names:
-            raise SpecError(f"unknown scale {scale!r}; known: {', '.join(specs.scale_names)}")
         if not results.is_dir():
             raise StoreError(f"no results directory {results}")
         store = Store(results, scale)
-        if names:
-            stored = {(store.manifest(f) or {}).get("experiment") for f in store.run_folders()}
-            unknown = [n for n in names if n not in specs.names and n not in stored]
-            if unknown:
-                raise SpecError(f"unknown experiment {unknown[0]!r}: neither in {experiments} nor stored at scale {scale}")
-        stale = stale_folders(store, specs, names or None)
-        if yes:
+        folders = store.run_folders()
+        if scale not in specs.scale_names and not folders:
+            raise SpecError(f"unknown scale {scale!r}; known: {', '.join(specs.scale_names)}")
+        stored = {folder_parts(folder)[0] for folder in folders}
+        unknown = [n for n in names or [] if n not in specs.names and n not in stored]
+        if unknown:
+            raise SpecError(f"unknown experiment {unknown[0]!r}: neither in {experiments} nor stored at scale {scale}")
+        listing = stale_folders(store, specs, names or None)
+        if yes and listing.remove:
             ensure_writable_folder(store.runs, f"results directory {results} is not writable")
     except (SpecError, StoreError) as error:
         fail(str(error))
-    for run in stale:
-        console.print(f"{run.folder.relative_to(store.runs)}: {run.why}", highlight=False, soft_wrap=True)
+
+    def say(folder: Path, what: str) -> None:
+        console.print(f"{folder.relative_to(store.runs)}: {what}", highlight=False, soft_wrap=True)
+
+    for run in listing.remove:
+        say(run.folder, run.why)
+    for run in listing.keep:
+        say(run.folder, f"{run.why}; kept")
+    for folder in listing.unreadable:
+        say(folder, "manifest unreadable or incomplete; kept (look at it)")
+    count = f"{len(listing.remove)} stale run folder{'' if len(listing.remove) == 1 else 's'} at scale {scale}"
     if not yes:
-        console.print(f"{len(stale)} stale run folders at scale {scale}; nothing removed (--yes removes them)", highlight=False)
+        console.print(f"{count}; nothing removed (--yes removes them)", highlight=False)
         return
-    removed, busy = remove(store, stale)
-    for folder in busy:
-        console.print(f"[yellow]left in place, a job is writing it now:[/] {folder}")
-    console.print(f"{removed} stale run folders removed at scale {scale}", highlight=False)
+    outcomes = remove(store, listing.remove)
+    for folder in outcomes["busy"]:
+        say(folder, "[yellow]left in place: a job is writing it now[/]")
+    for folder in outcomes["changed"]:
+        say(folder, "left in place: it holds another run now")
+    console.print(f"{count}: {len(outcomes['removed'])} removed", highlight=False)
 
 
 @criticality_app.command("reach")

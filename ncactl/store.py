@@ -265,6 +265,12 @@ def final_of(temporary: Path) -> Path:
     return temporary.with_name(temporary.name.split("-", 1)[1].rsplit("-", 1)[0])
 
 
+def folder_parts(folder: Path) -> tuple[str, str, str]:
+    """(experiment, variant, seed) of a run folder ``.../experiment=E/variant=V/seed=S``, from its path."""
+    return (folder.parent.parent.name.removeprefix("experiment="), folder.parent.name.removeprefix("variant="),
+            folder.name.removeprefix("seed="))
+
+
 def write_json(data: Any, path: Path) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n"))
 
@@ -434,8 +440,17 @@ class Store:
 
     def reuse_run(self, spec: RunSpec, seed: int, source: Path, started: float) -> Path:
         """Commit this job's run folder as a copy of ``source`` (the same training, stored under
-        another experiment / variant): its data files, its own spec, a manifest naming the source."""
+        another experiment / variant): its data files, its own spec, a manifest naming the source.
+        When ``source`` is the job's own folder (only a name or the seed count changed), relabel it
+        in place: new spec and run id, the rest of its manifest as it was."""
         final = self.run_dir(spec.experiment, spec.variant, seed)
+        if source.resolve() == final.resolve():  # its own training, under a new run id (a name or the seed count changed)
+            manifest = dict(self.manifest(final) or {})
+            manifest.update(run_id=run_id(spec, seed), relabelled=time.time(), command=sys.argv,
+                            relabelled_by_commit=git_commit())
+            write_json(spec.model_dump(mode="json"), final / "spec.json")
+            write_json(manifest, final / "manifest.json")  # last: the run id is what marks the job done
+            return final
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = temporary_sibling(final)
         shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("spec.json", "manifest.json", ".*"))
@@ -485,19 +500,23 @@ class Store:
                 lock.release()
         return removed
 
-    def remove_run(self, folder: Path) -> bool:
-        """Remove a committed run folder (moved aside first, so a crash leaves a leftover that
-        :meth:`clean_partial` removes, never half a folder); False when a job is writing it now."""
+    def remove_run(self, folder: Path, run: str) -> str:
+        """Remove a committed run folder if it still holds run id ``run``: "removed"; "busy" when a
+        job is writing it now; "changed" when it holds another run (or is gone) by the time the
+        job lock is held. The folder is moved aside first, so a crash leaves a leftover that
+        :meth:`clean_partial` removes, never half a folder."""
         lock = self._writer_lock(folder)
         try:
             lock.acquire(timeout=0)
         except filelock.Timeout:
-            return False
+            return "busy"
         try:
+            if (self.manifest(folder) or {}).get("run_id") != run:
+                return "changed"
             trash = temporary_sibling(folder, "trash")
             os.replace(folder, trash)
             shutil.rmtree(trash, ignore_errors=True)
-            return True
+            return "removed"
         finally:
             lock.release()
 
@@ -505,8 +524,7 @@ class Store:
         """The lock that a writer of ``final`` (a run folder or a cache entry) holds while writing it."""
         if final.parent == self.cache:
             return self.pretrain_lock(final.name)
-        return self._job_lock(final.parent.parent.name.removeprefix("experiment="),
-                              final.parent.name.removeprefix("variant="), final.name.removeprefix("seed="))
+        return self._job_lock(*folder_parts(final))
 
     def find_run(self, run: str | Path) -> Path:
         """A run folder from a path, or from a run id looked up in every scale of this directory.

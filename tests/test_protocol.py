@@ -419,6 +419,25 @@ def test_a_copy_is_copied_on_when_the_training_it_came_from_is_gone(tmp_path: Pa
                                   read_run(store.run_dir("table2", "new", 0))["evals"])
 
 
+def test_a_run_whose_training_stays_is_relabelled_in_place_not_copied_onto_itself(tiny_file: Path, tmp_path: Path) -> None:
+    """A seed count is outside the training key but inside the run id: the stored run becomes
+    stale, and the rerun relabels its own folder (new run id, same data, still a training)."""
+    store = Store(tmp_path / "results")
+    job = expand(load_experiments(tiny_file), ["table3"], scale="full", seed=0, variants=["standard"])
+    assert run_jobs(job, store).count("done") == 1
+    folder = store.run_dir("table3", "standard", 0)
+    before, evals = store.manifest(folder), read_run(folder)["evals"]
+    tiny_file.write_text(yaml.safe_dump(deep_merge(TINY_FILE, {"experiments": {"table3": {"overrides": {"seeds": 3}}}})))
+    again = expand(load_experiments(tiny_file), ["table3"], scale="full", seed=0, variants=["standard"])
+    assert again[0].spec.seeds == 3 and not store.is_done(again[0].spec, 0)
+    assert run_jobs(again, store).count("reused") == 1
+    after = store.manifest(folder)
+    assert after["run_id"] != before["run_id"] and store.is_done(again[0].spec, 0)
+    assert "reused_from" not in after and after["wall_s"] == before["wall_s"] and after["finished"] == before["finished"]
+    assert json.loads((folder / "spec.json").read_text())["seeds"] == 3
+    pd.testing.assert_frame_equal(read_run(folder)["evals"], evals)
+
+
 def test_jobs_are_seed_major_so_a_partial_protocol_has_every_variant(tiny_file: Path) -> None:
     jobs = expand(load_experiments(tiny_file), ["table3"], scale="full", seeds=3)
     assert [(j.seed, j.spec.variant) for j in jobs] == [

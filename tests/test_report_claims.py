@@ -51,8 +51,12 @@ def test_failed_runs_of_a_compared_variant_are_named_with_why() -> None:
     frame.loc[2, "status"] = "done"
     frame.loc[(frame["variant"] == "b") & (frame["seed"] == 0), ["status", "reason"]] = ["failed", "TrainingDiverged: loss nan"]
     [ours] = claims_table(frame, claims=BEATS)["ours (95% CI)"].tolist()
-    assert ours == "1 and 2 done runs (a: 2 failed, no pre-training attempt passed the success test; b: 1 failed)"
+    assert ours == ("1 and 2 done runs (a: 2 failed, no pre-training attempt passed the success test; "
+                    "b: 1 failed, TrainingDiverged)")
     assert "failed" not in claims_table(runs("tx", {"a": [1, 2], "b": [3, 4]}), claims=BEATS)["ours (95% CI)"].iloc[0]
+    frame.loc[1, "reason"] = "TrainingDiverged: loss inf"  # a's two failures, two causes
+    [mixed] = claims_table(frame, claims=BEATS)["ours (95% CI)"].tolist()
+    assert "(a: 1 failed, no pre-training attempt passed the success test; 1 failed, TrainingDiverged; b:" in mixed
 
 
 def test_the_difference_interval_holds_the_difference_and_is_seeded() -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
@@ -86,25 +87,35 @@ def stale_runs(frame: pd.DataFrame, experiments: Experiments, scale: str) -> tup
     """
     current, lines = [], []
     for row in frame.itertuples(index=False):
-        why = staleness(row.experiment, row.variant, int(row.seed), row.run_id, experiments, scale)
-        current.append(why is None)
-        if why is not None:
-            lines.append(f"`{row.experiment}` / `{row.variant}` / seed {row.seed}: {why}")
+        stale = staleness(row.experiment, row.variant, int(row.seed), row.run_id, experiments, scale)
+        current.append(stale is None)
+        if stale is not None:
+            hint = f"; {stale.hint}" if stale.hint else ""
+            lines.append(f"`{row.experiment}` / `{row.variant}` / seed {row.seed}: {stale.why} (left out{hint})")
     return pd.Series(current, index=frame.index, dtype=bool), lines
 
 
+@dataclass(frozen=True)
+class Staleness:
+    """Why a stored run is stale, and the command that brings its job up to date ("" when none does)."""
+
+    why: str
+    hint: str = ""
+
+
 def staleness(experiment: str, variant: str, seed: int, stored_id: str, experiments: Experiments,
-              scale: str) -> str | None:
+              scale: str) -> Staleness | None:
     """Why a stored run is stale (None: it is current), as :func:`stale_runs` says it."""
     try:
         expected = run_id(experiments.resolve(experiment, variant, scale), seed)
     except SpecError:
-        return "stale, no longer in experiments.yaml (left out)"
+        return Staleness("stale, no longer in experiments.yaml")
     if stored_id == expected:
         return None
     scale_option = "" if scale == FULL_SCALE else f" --scale {scale}"
-    return (f"stale, its spec or code version differs from the current one (left out; rerun with "
-            f"`ncactl train {experiment} --variant {variant} --seed {seed}{scale_option}`, which reruns it)")
+    return Staleness("stale, its spec or code version differs from the current one",
+                     f"rerun with `ncactl train {experiment} --variant {variant} --seed {seed}{scale_option}`, "
+                     "which reruns it")
 
 
 @contextmanager

@@ -112,14 +112,16 @@ GATE_FAILURE = "PretrainingFailed"
 
 
 def _failures(claim: Claim, failed: pd.DataFrame) -> str:
-    """" (a: 3 failed, no pre-training attempt passed the success test)", or "" when no compared run failed."""
+    """" (a: 3 failed, no pre-training attempt passed the success test)", each cause counted
+    ("2 failed, ...; 1 failed, TrainingDiverged"), or "" when no compared run failed."""
     parts = []
     why = failed["reason"] if "reason" in failed else pd.Series("", index=failed.index)
     for variant in dict.fromkeys(v for v in (claim.a, claim.b) if v):
-        reasons = why[failed["variant"] == variant].fillna("").astype(str) if len(failed) else []
-        if len(reasons):
-            gated = all(reason.startswith(GATE_FAILURE) for reason in reasons)
-            parts.append(f"{variant}: {len(reasons)} failed" + (", no pre-training attempt passed the success test" if gated else ""))
+        reasons = why[failed["variant"] == variant].fillna("").astype(str) if len(failed) else pd.Series(dtype=str)
+        causes = reasons.map(lambda r: "no pre-training attempt passed the success test" if r.startswith(GATE_FAILURE)
+                             else r.split(":", 1)[0].strip() or "no reason stored")
+        if len(causes):
+            parts.append(f"{variant}: " + "; ".join(f"{n} failed, {cause}" for cause, n in causes.value_counts(sort=False).items()))
     return f" ({'; '.join(parts)})" if parts else ""
 
 

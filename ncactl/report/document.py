@@ -203,7 +203,7 @@ def _overview(summaries: pd.DataFrame, experiments: Mapping[str, Mapping], table
         "",
         "job hours: the summed wall time of the jobs that ran under the experiment, pre-training "
         "included. A run copied from an identical training of another experiment counts as a run "
-        "of both, but its hours count only where it ran (or, where no stored run trained it any more, in "
+        "of both, but its hours count only where it ran (or, where no current run trained it, in "
         "its first copy). Jobs shared the machine's cores, so this "
         "is wall time, not core time.",
         "",
@@ -228,7 +228,7 @@ def _run_counts(runs: pd.DataFrame) -> dict:
 
 def _counted(runs: pd.DataFrame) -> pd.Series:
     """Whose wall time the job hours count: every run that trained, and of the copies of a training
-    no stored run trained (its source rerun under another spec, or removed), the first."""
+    no run of ``runs`` trained (its source rerun under another spec, stale, or removed), the first."""
     if "reused" not in runs:
         return pd.Series(True, index=runs.index)
     copied = runs["reused"].fillna(False).astype(bool)
@@ -244,7 +244,7 @@ def _job_hours(runs: pd.DataFrame) -> float:
     """Summed wall time in hours of the counted runs (:func:`_counted`); NaN when none or any is unknown."""
     if len(runs) == 0 or "wall_s" not in runs:
         return math.nan
-    ran = runs[runs["counted"]] if "counted" in runs else runs
+    ran = runs[runs["counted"] if "counted" in runs else _counted(runs)]
     wall = pd.to_numeric(ran["wall_s"], errors="coerce")
     return math.nan if wall.isna().any() else float(wall.sum()) / 3600
 
