@@ -332,7 +332,7 @@ def test_help_lists_every_command() -> None:
     result = CliRunner().invoke(app, ["--help"], env={"TERMINAL_WIDTH": "120", "COLUMNS": "120"})
     assert result.exit_code == 0, result.output
     listed = re.findall(r"^\W*([a-z]+)\s{2,}\S", result.output.split("Commands")[1], flags=re.MULTILINE)
-    assert listed == ["pretrain", "train", "ablate", "evaluate", "report", "sync", "criticality"], result.output
+    assert listed == ["pretrain", "train", "ablate", "evaluate", "report", "sync", "prune", "criticality"], result.output
 
 
 def test_each_scale_has_its_own_run_tree_and_shares_the_pretrain_cache(tiny_file: Path, tmp_path: Path) -> None:
