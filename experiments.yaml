@@ -260,8 +260,12 @@ experiments:
       es: {generations: 150}         # paper: 3x
   lunarlander-large-sweep:
     table: "ours"
-    title: the sweep behind lunarlander-large, a 12 x 12 lattice at 24 and 32 NCA steps per environment step (DDQN from explicit-target, LunarLander-v3; not in the thesis)
-    variants: [ddqn-explicit-target, ddqn-explicit-target-steps32]
+    title: the sweep behind lunarlander-large, a 12 x 12 lattice at 32 NCA steps per environment step against lunarlander's 10 x 10 at 24 (DDQN from explicit-target, LunarLander-v3; not in the thesis)
+    # ours: one new point; the sweep's other point is lunarlander's own ddqn-explicit-target row (10 x 10, 24 steps, seeds
+    # 0-2 of its ten). A 12 x 12 point at 24 steps would add ~4 job hours (three ~55 min DDQN seeds and their pre-trainings)
+    # to a reproduction already ~46 job hours from done (session 26); at fire rate 0.5 a signal crosses ~0.5 cells a step,
+    # so the larger lattice is tried with the steps that reach its outputs
+    variants: [ddqn-explicit-target-steps32]
     overrides:
       seeds: 3                     # ours: the issue's short sweep; the chosen point's seeds 0-2 are lunarlander-large's (copied by training key)
       env: {id: LunarLander-v3}
