@@ -260,6 +260,14 @@ def temporary_sibling(final: Path, kind: str = "tmp") -> Path:
     return final.parent / f".{kind}-{final.name}-{uuid.uuid4().hex[:8]}"
 
 
+def move_aside(folder: Path) -> Path:
+    """Rename ``folder`` to a trash sibling (atomic) and return it, to be removed at leisure: a crash
+    in between leaves a leftover that :meth:`Store.clean_partial` removes, never half a folder."""
+    trash = temporary_sibling(folder, "trash")
+    os.replace(folder, trash)
+    return trash
+
+
 def final_of(temporary: Path) -> Path:
     """The folder a :func:`temporary_sibling` stands for."""
     return temporary.with_name(temporary.name.split("-", 1)[1].rsplit("-", 1)[0])
@@ -469,8 +477,7 @@ class Store:
     def _replace(self, final: Path, tmp: Path) -> None:
         """Move a complete temporary folder into place, replacing an older folder atomically."""
         if final.exists():
-            trash = temporary_sibling(final, "trash")
-            os.replace(final, trash)
+            trash = move_aside(final)
             os.replace(tmp, final)
             shutil.rmtree(trash, ignore_errors=True)
         else:
@@ -488,16 +495,10 @@ class Store:
                      *self.runs.glob("experiment=*/variant=*/.trash-*"), *self.cache.glob(".tmp-*")]
         removed = 0
         for folder in leftovers:
-            lock = self._writer_lock(final_of(folder))
-            try:
-                lock.acquire(timeout=0)
-            except filelock.Timeout:
-                continue
-            try:
-                shutil.rmtree(folder, ignore_errors=True)
-                removed += 1
-            finally:
-                lock.release()
+            with self._unless_written(final_of(folder)) as free:
+                if free:
+                    shutil.rmtree(folder, ignore_errors=True)
+                    removed += 1
         return removed
 
     def remove_run(self, folder: Path, run: str) -> str:
@@ -505,18 +506,26 @@ class Store:
         job is writing it now; "changed" when it holds another run (or is gone) by the time the
         job lock is held. The folder is moved aside first, so a crash leaves a leftover that
         :meth:`clean_partial` removes, never half a folder."""
-        lock = self._writer_lock(folder)
+        with self._unless_written(folder) as free:
+            if not free:
+                return "busy"
+            if (self.manifest(folder) or {}).get("run_id") != run:
+                return "changed"
+            shutil.rmtree(move_aside(folder), ignore_errors=True)
+            return "removed"
+
+    @contextlib.contextmanager
+    def _unless_written(self, final: Path) -> Iterator[bool]:
+        """Hold the writer lock of ``final`` if no writer holds it now: yields True while held, else
+        False at once (a writer is busy there; nothing waits)."""
+        lock = self._writer_lock(final)
         try:
             lock.acquire(timeout=0)
         except filelock.Timeout:
-            return "busy"
+            yield False
+            return
         try:
-            if (self.manifest(folder) or {}).get("run_id") != run:
-                return "changed"
-            trash = temporary_sibling(folder, "trash")
-            os.replace(folder, trash)
-            shutil.rmtree(trash, ignore_errors=True)
-            return "removed"
+            yield True
         finally:
             lock.release()
 

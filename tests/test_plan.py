@@ -80,3 +80,23 @@ def test_a_cached_pre_training_is_not_planned_again_even_forced(tmp_path: Path) 
     assert [p.action for p in plan(jobs, store)] == ["run"]
     run_jobs(jobs, store)
     assert [p.action for p in plan(jobs, store, force=True)] == ["cached"]
+
+
+def test_a_retry_of_a_failed_run_is_priced_from_its_own_try(tmp_path: Path) -> None:
+    import json
+
+    experiments = load_experiments(tiny(tmp_path))
+    store = Store(tmp_path / "results")
+    run_jobs(expand(experiments, ["table3"], scale="full", variants=["standard"]), store)
+    manifest_file = store.run_dir("table3", "standard", 1) / "manifest.json"
+    manifest = json.loads(manifest_file.read_text())
+    manifest.update(status="failed", wall_s=0.25, reason="PretrainingFailed: no attempt passed")
+    manifest_file.write_text(json.dumps(manifest))  # a failed try of the same job (same run id)
+    jobs = expand(experiments, ["table3"], scale="full", variants=["standard"])
+    planned = plan(jobs, store)
+    assert [p.action for p in planned] == ["done", "run"]
+    found = estimates(planned, store)
+    assert found["table3/standard/seed=1"].seconds == 0.25 and found["table3/standard/seed=1"].retry
+    row = summary_rows(planned, found)[0]
+    assert row["retries"] == 1 and row["hours"] == 0.25 / 3600 and "1 retry of failed tries" in row["source"]
+    assert [p.action for p in plan(jobs, store, skip_failed=True)] == ["done", "done"]

@@ -6,7 +6,10 @@ for a cache-only pre-training job, find it ``cached``. The estimate is the media
 stored runs most like the job, which ran on the machines their manifests name: first the trained
 (not copied) done runs of the same experiment and variant at the same scale and code version, else
 those of the same environment, control, architecture and pre-training method at that scale, else
-those of the same environment, control and architecture (whatever their pre-training).
+those of the same environment, control and architecture (whatever their pre-training). A job whose
+own earlier try is stored as failed (same run id) is a retry and is priced from that try instead: a
+run is deterministic, so a retry repeats its failure in about its time (a failed gate, seconds once
+its attempts are cached; a divergence, minutes), unless what failed has changed since.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ class Estimate:
     seconds: float
     runs: int
     source: str  # which stored runs it is the median of, in words
+    retry: bool = False  # priced from the job's own failed try
 
 
 def plan(jobs: list[Job], store: Store, *, force: bool = False, skip_failed: bool = False) -> list[PlannedJob]:
@@ -92,6 +96,14 @@ def estimate(job: Job, trained: list[dict]) -> Estimate | None:
     return None
 
 
+def failed_try(job: Job, store: Store) -> Estimate | None:
+    """The wall time of the job's own earlier try when it is stored as failed (same run id), else None."""
+    if job.cache_only or store.stored_status(job.spec, job.seed) != "failed":
+        return None
+    wall = store.manifest(store.run_dir(job.spec.experiment, job.spec.variant, job.seed)).get("wall_s")
+    return Estimate(float(wall), 1, "failed try", retry=True) if wall else None
+
+
 def estimates(planned: list[PlannedJob], store: Store) -> dict[str, Estimate | None]:
     """Job name -> its estimate, for every job to ``run`` (each scale's stored runs read once)."""
     trained: dict[str, list[dict]] = {}
@@ -100,9 +112,10 @@ def estimates(planned: list[PlannedJob], store: Store) -> dict[str, Estimate | N
         if item.action != "run":
             continue
         scale = item.job.scale
+        scaled = Store(store.root, scale)
         if scale not in trained:
-            trained[scale] = _trained_runs(Store(store.root, scale))
-        out[item.job.name] = estimate(item.job, trained[scale])
+            trained[scale] = _trained_runs(scaled)
+        out[item.job.name] = failed_try(item.job, scaled) or estimate(item.job, trained[scale])
     return out
 
 
@@ -115,16 +128,29 @@ def summary_rows(planned: list[PlannedJob], found: dict[str, Estimate | None]) -
         row = rows.setdefault((spec.experiment, item.job.scale, spec.variant),
                               {"experiment": spec.experiment, "scale": item.job.scale, "variant": spec.variant,
                                "run": 0, "reuse": 0, "done": 0, "cached": 0, "hours": 0.0, "unestimated": 0,
-                               "source": ""})
+                               "retries": 0, "retry_hours": 0.0, "source": ""})
         row[item.action] += 1
         if item.action == "run":
             guess = found.get(item.job.name)
             if guess is None:
                 row["unestimated"] += 1
+                continue
+            row["hours"] += guess.seconds / 3600
+            if guess.retry:
+                row["retries"] += 1
+                row["retry_hours"] += guess.seconds / 3600
             else:
-                row["hours"] += guess.seconds / 3600
                 row["source"] = f"median {guess.seconds / 60:.1f} min of {guess.runs} stored {guess.source}"
+    for row in rows.values():
+        if row["retries"]:
+            retried = (f"{row['retries']} retr{'y' if row['retries'] == 1 else 'ies'} of failed tries, "
+                       f"{_duration(row['retry_hours'] * 3600)} as they took (--skip-failed skips them)")
+            row["source"] = f"{row['source']}; {retried}" if row["source"] else retried
     return list(rows.values())
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
 
 
 def plan_lines(names: list[str], experiments: Experiments, options: ProtocolOptions, stage: str | None = None) -> list[str]:
