@@ -15,8 +15,8 @@ One loop, read top to bottom. Per optimisation step:
    Q* is optionally clamped to the reward's value range (``target_clip``), and optionally
    lowered by ``advantage_learning`` alpha times the taken action's gap to the best,
    ``max_b Q(s, b, L_i) - Q(s, a, L_i)`` (the policy's detached Q on each lattice).
-   The loss is the MSE (or Huber, ``td_loss``) summed over the N lattices, plus the bound
-   penalty; gradients norm-clipped (or normalised per tensor, ``grad_norm``); AdamW; Polyak
+   The loss is the MSE (or Huber, ``td_loss``) summed over the N lattices, in Q's units or the
+   output cell's (``td_units``: Q / q_scale against Q* / q_scale), plus the bound penalty; gradients norm-clipped (or normalised per tensor, ``grad_norm``); AdamW; Polyak
    averaging (tau) of the target network after every step;
 3. validate every V steps: greedy, fresh resets, fresh lattices, up to max_steps.
 
@@ -250,10 +250,13 @@ def learn(policy: NCA, target: NCA, optimiser: torch.optim.Optimizer, pool: Latt
     if d.advantage_learning:
         q_star = q_star.unsqueeze(1) - advantage_correction(q[:, 0].detach().view(d.batch, n, -1), action,
                                                             d.advantage_learning)
+    q_all, q_fit = q[:, 0].view(d.batch, n, -1), q_taken
+    if d.td_units == "cell" and spec.nca.network == "nca":  # Q and Q* in the output cell's units
+        q_all, q_fit, q_star = q_all / spec.nca.q_scale, q_taken / spec.nca.q_scale, q_star / spec.nca.q_scale
     if outcomes is not None:
-        td_loss = all_action_loss(q[:, 0].view(d.batch, n, -1), q_star, d.gap_weight)
+        td_loss = all_action_loss(q_all, q_star, d.gap_weight)
     else:
-        td_loss = td_error_loss(q_taken, q_star, d.td_loss)
+        td_loss = td_error_loss(q_fit, q_star, d.td_loss)
     loss = td_loss + bound_penalty(after_s, spec.nca)
     if not torch.isfinite(loss):
         raise records.TrainingDiverged(f"DDQN loss became {float(loss.detach())} at step {step}")

@@ -268,6 +268,13 @@ class DDQNSpec(Spec):
                     "and learning re-runs them through the current weights first, so a replayed lattice is the one "
                     "today's controller would have built, not the one the weights of its time built (ncactl/burn_in.py)")
     td_loss: Literal["mse", "huber"] = Field("mse", description="TD loss: mse (paper) or huber (smooth L1, delta 1)")
+    td_units: Literal["q", "cell"] = Field(
+        "q", json_schema_extra=ADDED,
+        description="the units the TD loss is measured in (ours): q = Q itself (CODE_VERSION 0.4.0); cell = the NCA's "
+                    "output cell, Q / nca.q_scale against Q* / nca.q_scale, as Variengien fits his targets x 0.01. At "
+                    "q_scale s the q loss is s^2 times the cell loss, so the bound penalty is s^2 times weaker against "
+                    "it (LunarLander at 50: 2500x, and the lattice grew past its bound until Q diverged); the two are "
+                    "the same at q_scale 1 and for the mlp, whose Q is its output (docs/method.md section 4)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
     lattice_pool: int = Field(512, ge=1, description="lattice pool size")

@@ -366,3 +366,28 @@ def test_advantage_learning_lowers_each_lattices_target_by_the_taken_actions_gap
     assert bool((gap > 0).any())  # some taken actions are not the greedy ones, so the test can fail
     expected = raw if alpha == 0.0 else raw.unsqueeze(1) - alpha * gap
     assert torch.equal(seen["q_star"], expected)
+
+
+@pytest.mark.parametrize("network", ["nca", "mlp"])
+def test_the_td_loss_in_cell_units_is_the_q_loss_over_q_scale_squared(make_spec, network):
+    """td_units cell fits Q / q_scale to Q* / q_scale: for the NCA the loss is the q-units loss / q_scale^2 on the
+    same batch and draws, the mean Q taken is unchanged; the mlp has no output cells, so its loss is the same."""
+    scale = 50.0
+    losses = {}
+    for units in ("q", "cell"):
+        spec = make_spec({"nca": {"network": network, "q_scale": scale}, "ddqn": {"td_units": units},
+                          **({"pretrain": {"method": "none"}} if network == "mlp" else {})})
+        b = spec.ddqn.batch
+        policy = NCA(spec.nca, 4, 2, torch.Generator().manual_seed(0))
+        target = copy.deepcopy(policy)
+        optimiser = torch.optim.AdamW(policy.parameters(), lr=spec.ddqn.lr)
+        pool = LatticePool(spec.ddqn.lattice_pool, spec.nca, torch.Generator().manual_seed(1))
+        g = torch.Generator().manual_seed(2)
+        batch = (torch.rand(b, 4, generator=g), torch.randint(0, 2, (b,), generator=g),
+                 100.0 * torch.rand(b, generator=g), torch.rand(b, 4, generator=g), torch.zeros(b))
+        losses[units] = ddqn.learn(policy, target, optimiser, pool, batch, None, spec,
+                                   torch.Generator().manual_seed(3), 1)
+    (q_loss, q_mean), (cell_loss, cell_mean) = losses["q"], losses["cell"]
+    assert cell_mean == q_mean and q_loss > 1.0
+    expected = q_loss / scale ** 2 if network == "nca" else q_loss
+    assert cell_loss == pytest.approx(expected, rel=1e-5)
