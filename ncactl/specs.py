@@ -272,9 +272,10 @@ class DDQNSpec(Spec):
         "q", json_schema_extra=ADDED,
         description="the units the TD loss is measured in (ours): q = Q itself (CODE_VERSION 0.4.0); cell = the NCA's "
                     "output cell, Q / nca.q_scale against Q* / nca.q_scale, as Variengien fits his targets x 0.01. At "
-                    "q_scale s the q loss is s^2 times the cell loss, so the bound penalty is s^2 times weaker against "
-                    "it (LunarLander at 50: 2500x, and the lattice grew past its bound until Q diverged); the two are "
-                    "the same at q_scale 1 and for the mlp, whose Q is its output (docs/method.md section 4)")
+                    "q_scale s the MSE in q units is s^2 times the cell one, so the bound penalty is s^2 times weaker "
+                    "against it (LunarLander at 50: 2500x, and the lattice grew past its bound until Q diverged); "
+                    "huber's delta and grad_clip act in the chosen units. The same at q_scale 1; for the mlp, whose Q "
+                    "is its output, and for ES runs it does nothing and is left out of run ids (docs/method.md section 4)")
     env_pool: int = Field(10, ge=1, description="environment pool size")
     env_steps: int = Field(2, ge=1, description="K: env steps from a pooled state per optimisation step")
     lattice_pool: int = Field(512, ge=1, description="lattice pool size")
@@ -343,6 +344,14 @@ class RunSpec(Spec):
     pretrain: PretrainSpec = PretrainSpec()
     ddqn: DDQNSpec = DDQNSpec()
     es: ESSpec = ESSpec()
+
+    def hash_payload(self, **dump_options: Any) -> dict:
+        """As :meth:`Spec.hash_payload`, less ``ddqn.td_units`` where it changes nothing (no DDQN
+        training, or the mlp, which has no output cells), so that it never splits identical trainings."""
+        payload = super().hash_payload(**dump_options)
+        if self.stage != "train" or self.control != "ddqn" or self.nca.network == "mlp":
+            payload.get("ddqn", {}).pop("td_units", None)
+        return payload
 
     @model_validator(mode="after")
     def _mlp_is_not_pretrained(self) -> "RunSpec":

@@ -522,6 +522,10 @@ class Store:
         try:
             lock.acquire(timeout=0)
         except filelock.Timeout:
+            held = False
+        else:
+            held = True
+        if not held:
             yield False
             return
         try:

@@ -368,14 +368,26 @@ def test_advantage_learning_lowers_each_lattices_target_by_the_taken_actions_gap
     assert torch.equal(seen["q_star"], expected)
 
 
+@pytest.mark.parametrize("alpha", [0.0, 0.5])
 @pytest.mark.parametrize("network", ["nca", "mlp"])
-def test_the_td_loss_in_cell_units_is_the_q_loss_over_q_scale_squared(make_spec, network):
-    """td_units cell fits Q / q_scale to Q* / q_scale: for the NCA the loss is the q-units loss / q_scale^2 on the
-    same batch and draws, the mean Q taken is unchanged; the mlp has no output cells, so its loss is the same."""
+def test_the_td_loss_in_cell_units_is_the_q_loss_over_q_scale_squared(make_spec, monkeypatch, network, alpha):
+    """td_units cell fits Q / q_scale to Q* / q_scale: for the NCA the loss, and the gradient it backpropagates,
+    are the q-units ones / q_scale^2 on the same batch and draws (bound penalty off, no clip, so nothing else
+    enters), with and without advantage learning; the mean Q taken stays in Q's units; the mlp has no output
+    cells, so for it nothing changes."""
     scale = 50.0
-    losses = {}
+    seen, real_condition = {}, ddqn.condition_gradients
+
+    def condition(parameters, spec):
+        parameters = list(parameters)
+        seen["grads"] = [p.grad.clone() for p in parameters if p.grad is not None]
+        return real_condition(parameters, spec)
+
+    monkeypatch.setattr(ddqn, "condition_gradients", condition)
+    runs = {}
     for units in ("q", "cell"):
-        spec = make_spec({"nca": {"network": network, "q_scale": scale}, "ddqn": {"td_units": units},
+        spec = make_spec({"nca": {"network": network, "q_scale": scale, "bound_weight": 0.0},
+                          "ddqn": {"td_units": units, "advantage_learning": alpha, "grad_clip": 1e30},
                           **({"pretrain": {"method": "none"}} if network == "mlp" else {})})
         b = spec.ddqn.batch
         policy = NCA(spec.nca, 4, 2, torch.Generator().manual_seed(0))
@@ -385,9 +397,33 @@ def test_the_td_loss_in_cell_units_is_the_q_loss_over_q_scale_squared(make_spec,
         g = torch.Generator().manual_seed(2)
         batch = (torch.rand(b, 4, generator=g), torch.randint(0, 2, (b,), generator=g),
                  100.0 * torch.rand(b, generator=g), torch.rand(b, 4, generator=g), torch.zeros(b))
-        losses[units] = ddqn.learn(policy, target, optimiser, pool, batch, None, spec,
-                                   torch.Generator().manual_seed(3), 1)
-    (q_loss, q_mean), (cell_loss, cell_mean) = losses["q"], losses["cell"]
+        loss, q_mean = ddqn.learn(policy, target, optimiser, pool, batch, None, spec,
+                                  torch.Generator().manual_seed(3), 1)
+        runs[units] = (loss, q_mean, seen["grads"])
+    (q_loss, q_mean, q_grads), (cell_loss, cell_mean, cell_grads) = runs["q"], runs["cell"]
     assert cell_mean == q_mean and q_loss > 1.0
-    expected = q_loss / scale ** 2 if network == "nca" else q_loss
-    assert cell_loss == pytest.approx(expected, rel=1e-5)
+    factor = scale ** -2 if network == "nca" else 1.0
+    assert cell_loss == pytest.approx(q_loss * factor, rel=1e-5)
+    assert len(cell_grads) == len(q_grads) > 0
+    for cell, q in zip(cell_grads, q_grads, strict=True):
+        torch.testing.assert_close(cell, q * factor, rtol=1e-4, atol=1e-12)
+
+
+@pytest.mark.parametrize("overrides", [{"control": "es"}, {"stage": "pretrain"},
+                                       {"nca": {"network": "mlp"}, "pretrain": {"method": "none"}}])
+def test_td_units_is_left_out_of_run_ids_where_it_does_nothing(make_spec, overrides):
+    from ncactl.store import run_id, training_key
+
+    def ids(units: str) -> tuple[str, str]:
+        spec = make_spec({**overrides, "ddqn": {"td_units": units}})
+        return run_id(spec, 0), training_key(spec, 0)
+
+    assert ids("cell") == ids("q")
+
+
+def test_td_units_cell_changes_the_run_id_of_an_nca_ddqn_run(make_spec):
+    from ncactl.store import run_id, training_key
+
+    q, cell = make_spec({"ddqn": {"td_units": "q"}}), make_spec({"ddqn": {"td_units": "cell"}})
+    assert run_id(q, 0) != run_id(cell, 0) and training_key(q, 0) != training_key(cell, 0)
+    assert run_id(q, 0) == run_id(make_spec(), 0)  # the default keeps every stored id

@@ -100,3 +100,7 @@ def test_a_retry_of_a_failed_run_is_priced_from_its_own_try(tmp_path: Path) -> N
     row = summary_rows(planned, found)[0]
     assert row["retries"] == 1 and row["hours"] == 0.25 / 3600 and "1 retry of failed tries" in row["source"]
     assert [p.action for p in plan(jobs, store, skip_failed=True)] == ["done", "done"]
+    manifest.update(reason="RuntimeError: the disk was full")  # resumes from its checkpoint: not a repeat
+    manifest_file.write_text(json.dumps(manifest))
+    found = estimates(plan(jobs, store), store)
+    assert not found["table3/standard/seed=1"].retry and found["table3/standard/seed=1"].source == "table3/standard"

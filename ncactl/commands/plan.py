@@ -7,9 +7,10 @@ stored runs most like the job, which ran on the machines their manifests name: f
 (not copied) done runs of the same experiment and variant at the same scale and code version, else
 those of the same environment, control, architecture and pre-training method at that scale, else
 those of the same environment, control and architecture (whatever their pre-training). A job whose
-own earlier try is stored as failed (same run id) is a retry and is priced from that try instead: a
-run is deterministic, so a retry repeats its failure in about its time (a failed gate, seconds once
-its attempts are cached; a divergence, minutes), unless what failed has changed since.
+own earlier try is stored as a failure that a rerun repeats (same run id; a failed pre-training gate
+or a divergence) is a retry, priced from that try instead: a run is deterministic, so a retry fails
+again the same way, a divergence in its time and a gate in seconds (its attempts are cached; a try
+that computed them itself overstates it).
 """
 
 from __future__ import annotations
@@ -20,9 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ncactl.options import ProtocolOptions
-from ncactl.protocol import Job, _pretraining_cached, protocol_jobs, split_duplicates
+from ncactl.protocol import Job, PretrainingFailed, _pretraining_cached, protocol_jobs, split_duplicates
+from ncactl.records import TrainingDiverged
 from ncactl.specs import Experiments, SpecError, load_experiments
-from ncactl.store import CODE_VERSION, FULL_SCALE, Store, scale_suffix
+from ncactl.store import CODE_VERSION, FULL_SCALE, Store, run_id, scale_suffix
+
+REPEATED_FAILURES = (f"{PretrainingFailed.__name__}:", f"{TrainingDiverged.__name__}:")
+"""Stored failure reasons a rerun repeats: every gate attempt is cached, and a diverging run starts over."""
 
 
 @dataclass(frozen=True)
@@ -97,11 +102,16 @@ def estimate(job: Job, trained: list[dict]) -> Estimate | None:
 
 
 def failed_try(job: Job, store: Store) -> Estimate | None:
-    """The wall time of the job's own earlier try when it is stored as failed (same run id), else None."""
-    if job.cache_only or store.stored_status(job.spec, job.seed) != "failed":
+    """The wall time of the job's own earlier try when it is stored as failed (same run id) in a way
+    a rerun repeats (a failed gate, a divergence), else None: any other failure resumes from its
+    checkpoint, so its try's time says nothing about the rest."""
+    if job.cache_only:
         return None
-    wall = store.manifest(store.run_dir(job.spec.experiment, job.spec.variant, job.seed)).get("wall_s")
-    return Estimate(float(wall), 1, "failed try", retry=True) if wall else None
+    manifest = store.manifest(store.run_dir(job.spec.experiment, job.spec.variant, job.seed)) or {}
+    if manifest.get("run_id") != run_id(job.spec, job.seed) or manifest.get("status") != "failed" \
+            or not str(manifest.get("reason", "")).startswith(REPEATED_FAILURES) or not manifest.get("wall_s"):
+        return None
+    return Estimate(float(manifest["wall_s"]), 1, "failed try", retry=True)
 
 
 def estimates(planned: list[PlannedJob], store: Store) -> dict[str, Estimate | None]:
