@@ -16,8 +16,9 @@ One loop, read top to bottom. Per optimisation step:
    lowered by ``advantage_learning`` alpha times the taken action's gap to the best,
    ``max_b Q(s, b, L_i) - Q(s, a, L_i)`` (the policy's detached Q on each lattice).
    The loss is the MSE (or Huber, ``td_loss``) summed over the N lattices, in Q's units or the
-   output cell's (``td_units``: Q / q_scale against Q* / q_scale), plus the bound penalty; gradients norm-clipped (or normalised per tensor, ``grad_norm``); AdamW; Polyak
-   averaging (tau) of the target network after every step;
+   output cell's (``td_units``: Q / q_scale against Q* / q_scale), plus the bound penalty;
+   gradients norm-clipped (or normalised per tensor, ``grad_norm``); AdamW; Polyak averaging
+   (tau) of the target network after every step;
 3. validate every V steps: greedy, fresh resets, fresh lattices, up to max_steps.
 
 Which lattices act and learn is the option ``lattice_regime`` (docs/method.md section 4):

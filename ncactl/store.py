@@ -378,12 +378,15 @@ class Store:
         except (OSError, ValueError):
             return None
 
+    def stored_manifest(self, spec: RunSpec, seed: int) -> dict | None:
+        """The manifest of this exact job (same run id) when it was stored earlier, else None."""
+        manifest = self.manifest(self.run_dir(spec.experiment, spec.variant, seed))
+        return manifest if manifest and manifest.get("run_id") == run_id(spec, seed) else None
+
     def stored_status(self, spec: RunSpec, seed: int) -> str | None:
         """"done" or "failed" when this exact job (same run id) was stored earlier, else None."""
-        manifest = self.manifest(self.run_dir(spec.experiment, spec.variant, seed))
-        if not manifest or manifest.get("run_id") != run_id(spec, seed):
-            return None
-        return manifest.get("status") if manifest.get("status") in ("done", "failed") else None
+        status = (self.stored_manifest(spec, seed) or {}).get("status")
+        return status if status in ("done", "failed") else None
 
     def is_done(self, spec: RunSpec, seed: int, *, count_failed: bool = False) -> bool:
         """True when this exact job (same run id) finished earlier as done; a failed run counts

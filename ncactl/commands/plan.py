@@ -24,7 +24,7 @@ from ncactl.options import ProtocolOptions
 from ncactl.protocol import Job, PretrainingFailed, _pretraining_cached, protocol_jobs, split_duplicates
 from ncactl.records import TrainingDiverged
 from ncactl.specs import Experiments, SpecError, load_experiments
-from ncactl.store import CODE_VERSION, FULL_SCALE, Store, run_id, scale_suffix
+from ncactl.store import CODE_VERSION, FULL_SCALE, Store, scale_suffix
 
 REPEATED_FAILURES = (f"{PretrainingFailed.__name__}:", f"{TrainingDiverged.__name__}:")
 """Stored failure reasons a rerun repeats: every gate attempt is cached, and a diverging run starts over."""
@@ -107,9 +107,9 @@ def failed_try(job: Job, store: Store) -> Estimate | None:
     checkpoint, so its try's time says nothing about the rest."""
     if job.cache_only:
         return None
-    manifest = store.manifest(store.run_dir(job.spec.experiment, job.spec.variant, job.seed)) or {}
-    if manifest.get("run_id") != run_id(job.spec, job.seed) or manifest.get("status") != "failed" \
-            or not str(manifest.get("reason", "")).startswith(REPEATED_FAILURES) or not manifest.get("wall_s"):
+    manifest = store.stored_manifest(job.spec, job.seed) or {}
+    if manifest.get("status") != "failed" or not str(manifest.get("reason", "")).startswith(REPEATED_FAILURES) \
+            or not manifest.get("wall_s"):
         return None
     return Estimate(float(manifest["wall_s"]), 1, "failed try", retry=True)
 
