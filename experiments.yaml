@@ -80,6 +80,10 @@ variants:
   # ours: more NCA steps per environment step for a larger lattice (lunarlander-large-sweep): at fire rate 0.5 a signal
   # crosses ~0.5 cells per step, and 12 x 12 puts the outputs further from the inputs than 10 x 10
   ddqn-explicit-target-steps32: {control: ddqn, pretrain: *explicit_target, nca: {steps: 32}}
+  # ours: the mlp at 3x LunarLander's DDQN steps (lunarlander-large-sweep): whether the loop's budget, not the lattice,
+  # is what holds LunarLander below 200. Scratch, seed 0 at 10500 steps: curve mean -193, best validation 231, with its
+  # four validations above 200, all after step 10000 (AMD EPYC, CODE_VERSION 0.4.0)
+  mlp-steps31500: {<<: *mlp, ddqn: {<<: *acting_loop, steps: 31500}}
   # control training (Table V, LunarLander)
   ddqn: {control: ddqn}
   es:
@@ -263,12 +267,12 @@ experiments:
       es: {generations: 150}         # paper: 3x
   lunarlander-large-sweep:
     table: "ours"
-    title: the sweep behind lunarlander-large, a 12 x 12 lattice at 32 NCA steps per environment step against lunarlander's 10 x 10 at 24 (DDQN from explicit-target, LunarLander-v3; not in the thesis)
+    title: the sweep behind lunarlander-large, a 12 x 12 lattice at 32 NCA steps per environment step against lunarlander's 10 x 10 at 24 (DDQN from explicit-target, LunarLander-v3; not in the thesis), and the mlp control at the budget and at 3x it
     # ours: one new point; the sweep's other point is lunarlander's own ddqn-explicit-target row (10 x 10, 24 steps, seeds
     # 0-2 of its ten). A 12 x 12 point at 24 steps would add ~4 job hours (three ~55 min DDQN seeds and their pre-trainings)
     # to a reproduction already ~46 job hours from done (session 26); at fire rate 0.5 a signal crosses ~0.5 cells a step,
     # so the larger lattice is tried with the steps that reach its outputs
-    variants: [ddqn-explicit-target-steps32]
+    variants: [ddqn-explicit-target-steps32, mlp, mlp-steps31500]   # ours: the mlp rows are the loop's ceiling at the budget and at 3x it
     overrides:
       seeds: 3                     # ours: the issue's short sweep; the chosen point's seeds 0-2 are lunarlander-large's (copied by training key)
       env: {id: LunarLander-v3}
