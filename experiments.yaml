@@ -205,7 +205,9 @@ experiments:
   table4:
     table: "IV"
     title: explicit vs implicit pre-training (new architecture, DDQN, CartPole)
-    variants: [explicit, implicit]
+    # ours: explicit-target, the explicit objective that passes the success test; its runs are table5's
+    # ddqn-explicit-target (one training key), copied, so the row costs no compute
+    variants: [explicit, implicit, explicit-target]
     overrides: {control: ddqn}
   table5:
     table: "V"

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
 
-from ncactl.report.claims import Claim, beside_first, claims_table
+from ncactl.report.claims import CLAIMS, Claim, beside_first, claims_table
 from ncactl.report.stats import difference_ci
+from ncactl.specs import load_experiments
+from ncactl.store import training_key
+
+EXPERIMENTS = Path(__file__).parents[1] / "experiments.yaml"
 
 
 def runs(experiment: str, scores: dict[str, list[float]], **columns: dict[str, list]) -> pd.DataFrame:
@@ -132,3 +138,17 @@ def test_a_claim_the_first_reproduction_did_not_have_shows_a_dash() -> None:
                           "code_version": "0.2.0", "commit": "abc", "runs": 8})
     table = beside_first(claims_table(now, claims=CHANGED[:1]), first, claims=CHANGED[:1])
     assert table["first reproduction (0.2.0)"].tolist() == ["-"] and table["why they differ"].tolist() == [""]
+
+
+def test_every_claim_names_variants_its_experiment_runs() -> None:
+    experiments = load_experiments(EXPERIMENTS)
+    for claim in CLAIMS:
+        variants = experiments.entry(claim.experiment).variants
+        assert {claim.a, claim.b} - {""} <= set(variants), claim.text
+
+
+def test_explicit_target_in_table4_is_table5s_training() -> None:
+    experiments = load_experiments(EXPERIMENTS)
+    table4 = experiments.resolve("table4", "explicit-target", "full")
+    table5 = experiments.resolve("table5", "ddqn-explicit-target", "full")
+    assert training_key(table4, 0) == training_key(table5, 0)

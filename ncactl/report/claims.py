@@ -51,6 +51,7 @@ _REGIME = "one persistent lattice per environment slot instead of learning latti
 _LOOP = f"the DDQN loop (failure reward for +1 per step, gamma 0.99 for 0.95, {_REGIME}; docs/training-loop.md)"
 _LUNAR_LOOP = f"the DDQN loop (gamma 0.99 for 0.95, {_REGIME}; docs/training-loop.md)"
 _GATED = "explicit runs start only from a pre-training that passes the success test (docs/method.md section 3)"
+_TARGET = "explicit-target, ours"  # the explicit objective that passes the success test (docs/method.md section 3)
 _SUCCESS_TEST = ("the success test (xi inside the lattice, C(r) decaying, the lattice alive, the outputs seeing the "
                  "input) replaced the first reproduction's check of xi alone (above a floor, at most the lattice size)")
 
@@ -67,15 +68,25 @@ CLAIMS: tuple[Claim, ...] = (
           "implicit", "standard", "1198 vs 750", _LOOP),
     Claim("Explicit criticality pre-training beats implicit", "Table IV", "table4", "greater",
           "explicit", "implicit", "1364 vs 1198", f"{_LOOP}; {_GATED}"),
+    Claim(f"Explicit criticality pre-training beats implicit ({_TARGET})", "Table IV", "table4", "greater",
+          "explicit-target", "implicit", "1364 vs 1198"),
     Claim("Explicit pre-training is prone to failure; implicit always succeeds", "Sections V-VI", "pretraining",
           "reliability", "explicit", "implicit", "no rate given", _SUCCESS_TEST),
     Claim("The evolution strategy is a viable alternative to DDQN", "Table V", "table5", "similar",
           "es", "ddqn", "1308 vs 1364", f"{_LOOP}; {_GATED}"),
+    Claim(f"The evolution strategy is a viable alternative to DDQN ({_TARGET})", "Table V", "table5", "similar",
+          "es-explicit-target", "ddqn-explicit-target", "1308 vs 1364"),
     Claim("On LunarLander, DDQN never reaches a score of 200", "Fig. 19", "lunarlander", "never",
           "ddqn", thesis="no run", changed=f"{_LUNAR_LOOP}; {_GATED}"),
+    Claim(f"On LunarLander, DDQN never reaches a score of 200 ({_TARGET})", "Fig. 19", "lunarlander", "never",
+          "ddqn-explicit-target", thesis="no run"),
     Claim("On LunarLander, the evolution strategy improves but never reaches 200", "Fig. 20", "lunarlander",
           "never", "es", thesis="no run", changed=_GATED),
+    Claim(f"On LunarLander, the evolution strategy improves but never reaches 200 ({_TARGET})", "Fig. 20",
+          "lunarlander", "never", "es-explicit-target", thesis="no run"),
 )
+"""The thesis's claims; a claim about explicit pre-training is checked twice: from the thesis's explicit
+objective (gated, its rows fail where no attempt passes) and from explicit-target, which passes."""
 
 VERDICT_RULE = (
     "Verdict: for 'A beats B', the 95% percentile bootstrap interval of the difference of the two "
