@@ -80,6 +80,9 @@ variants:
   # ours: more NCA steps per environment step for a larger lattice (lunarlander-large-sweep): at fire rate 0.5 a signal
   # crosses ~0.5 cells per step, and 12 x 12 puts the outputs further from the inputs than 10 x 10
   ddqn-explicit-target-steps32: {control: ddqn, pretrain: *explicit_target, nca: {steps: 32}}
+  # ours: lunarlander's ddqn-explicit-target row inside lunarlander-large (one training key: lunarlander's lattice, its
+  # one pre-training attempt and its ES generations, which the run id hashes), copied, so the row costs no compute
+  ddqn-explicit-target-10x10: {control: ddqn, pretrain: {<<: *explicit_target, attempts: 1}, nca: {height: 10, width: 10}, es: {generations: 150}}
   # ours: the mlp at 3x LunarLander's DDQN steps (lunarlander-large-sweep): whether the loop's budget, not the lattice,
   # is what holds LunarLander below 200. Scratch, seed 0 at 10500 steps: curve mean -193, best validation 231, with its
   # four validations above 200, all after step 10000 (AMD EPYC, CODE_VERSION 0.4.0)
@@ -282,6 +285,16 @@ experiments:
       # ours: the thesis names the lattice as LunarLander's likely limit; 12 x 12 (144 cells) against lunarlander's 10 x 10.
       # A learning step costs ~1.4x 10 x 10's at 12 x 12 and ~3.2x at 16 x 16 (session 25, B = 32, AMD EPYC, loaded): 16 x 16
       # would put ten DDQN seeds near 24 job hours, past the reproduction's budget
+      nca: {height: 12, width: 12, q_scale: 50.0}
+  lunarlander-large:
+    table: "ours"
+    title: LunarLander on a larger lattice, 12 x 12 at 32 NCA steps per environment step, against lunarlander's 10 x 10 at 24 and the mlp control (DDQN from explicit-target, LunarLander-v3; not in the thesis)
+    # ours: the issue's larger lattice, the sweep's point (lunarlander-large-sweep, seeds 0-2, copied by training key);
+    # the 10 x 10 row is lunarlander's ddqn-explicit-target and the mlp the sweep's mlp, all three copied where stored
+    variants: [ddqn-explicit-target-steps32, ddqn-explicit-target-10x10, mlp]
+    overrides:
+      env: {id: LunarLander-v3}
+      ddqn: {steps: 10500, reward: env, td_units: cell}   # the sweep's (and lunarlander's) budget, reward and TD units
       nca: {height: 12, width: 12, q_scale: 50.0}
 
 scales:

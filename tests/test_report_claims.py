@@ -147,8 +147,12 @@ def test_every_claim_names_variants_its_experiment_runs() -> None:
         assert {claim.a, claim.b} - {""} <= set(variants), claim.text
 
 
-def test_explicit_target_in_table4_is_table5s_training() -> None:
+@pytest.mark.parametrize("row, source", [
+    (("table4", "explicit-target"), ("table5", "ddqn-explicit-target")),
+    (("lunarlander-large", "ddqn-explicit-target-10x10"), ("lunarlander", "ddqn-explicit-target")),
+    (("lunarlander-large", "ddqn-explicit-target-steps32"), ("lunarlander-large-sweep", "ddqn-explicit-target-steps32")),
+    (("lunarlander-large", "mlp"), ("lunarlander-large-sweep", "mlp")),
+])
+def test_a_claims_row_that_repeats_another_experiments_row_is_its_training(row, source) -> None:
     experiments = load_experiments(EXPERIMENTS)
-    table4 = experiments.resolve("table4", "explicit-target", "full")
-    table5 = experiments.resolve("table5", "ddqn-explicit-target", "full")
-    assert training_key(table4, 0) == training_key(table5, 0)
+    assert training_key(experiments.resolve(*row, "full"), 0) == training_key(experiments.resolve(*source, "full"), 0)

@@ -84,6 +84,9 @@ CLAIMS: tuple[Claim, ...] = (
           "never", "es", thesis="no run", changed=_GATED),
     Claim(f"On LunarLander, the evolution strategy improves but never reaches 200 ({_TARGET})", "Fig. 20",
           "lunarlander", "never", "es-explicit-target", thesis="no run"),
+    Claim("A larger lattice would let the NCA find a LunarLander policy (the thesis's conjecture, not tested there)",
+          "Discussion of Fig. 20", "lunarlander-large", "greater", "ddqn-explicit-target-steps32",
+          "ddqn-explicit-target-10x10", thesis="not tested"),
 )
 """The thesis's claims; a claim about explicit pre-training is checked twice: from the thesis's explicit
 objective (gated, its rows fail where no attempt passes) and from explicit-target, which passes."""
