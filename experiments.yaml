@@ -267,7 +267,7 @@ experiments:
       # paper: 3x the CartPole budget; the environment's shaped reward. ours: the TD loss in the output cell's units (Q / 50),
       # as Variengien fits targets; in Q's units the bound penalty was 2500x weaker against it, the lattice grew past its bound
       # and Q diverged (seed 1: mean Q 6 -> 2739 and loss inf at step 409; in cell units stable to step 2000, docs/training-loop.md)
-      ddqn: {steps: 10500, reward: env, td_units: cell}
+      ddqn: &lunar_ddqn {steps: 10500, reward: env, td_units: cell}
       nca: {height: 10, width: 10, q_scale: 50.0}   # ours: 8 input cells + 4 output cells need a wider ring; Q of +-100s
       es: {generations: 150}         # paper: 3x
   lunarlander-large-sweep:
@@ -281,11 +281,11 @@ experiments:
     overrides:
       seeds: 3                     # ours: the issue's short sweep; the chosen point's seeds 0-2 are lunarlander-large's (copied by training key)
       env: {id: LunarLander-v3}
-      ddqn: {steps: 10500, reward: env, td_units: cell}   # lunarlander's budget, reward and TD units
+      ddqn: *lunar_ddqn            # lunarlander's budget, reward and TD units
       # ours: the thesis names the lattice as LunarLander's likely limit; 12 x 12 (144 cells) against lunarlander's 10 x 10.
       # A learning step costs ~1.4x 10 x 10's at 12 x 12 and ~3.2x at 16 x 16 (session 25, B = 32, AMD EPYC, loaded): 16 x 16
       # would put ten DDQN seeds near 24 job hours, past the reproduction's budget
-      nca: {height: 12, width: 12, q_scale: 50.0}
+      nca: &large_lattice {height: 12, width: 12, q_scale: 50.0}
   lunarlander-large:
     table: "ours"
     title: LunarLander on a larger lattice, 12 x 12 at 32 NCA steps per environment step, against lunarlander's 10 x 10 at 24 and the mlp control (DDQN from explicit-target, LunarLander-v3; not in the thesis)
@@ -294,8 +294,8 @@ experiments:
     variants: [ddqn-explicit-target-steps32, ddqn-explicit-target-10x10, mlp]
     overrides:
       env: {id: LunarLander-v3}
-      ddqn: {steps: 10500, reward: env, td_units: cell}   # the sweep's (and lunarlander's) budget, reward and TD units
-      nca: {height: 12, width: 12, q_scale: 50.0}
+      ddqn: *lunar_ddqn            # the sweep's (and lunarlander's) budget, reward and TD units
+      nca: *large_lattice
 
 scales:
   full: {}                       # the paper's protocol counts with the sizes above

@@ -140,8 +140,12 @@ def test_a_claim_the_first_reproduction_did_not_have_shows_a_dash() -> None:
     assert table["first reproduction (0.2.0)"].tolist() == ["-"] and table["why they differ"].tolist() == [""]
 
 
-def test_every_claim_names_variants_its_experiment_runs() -> None:
-    experiments = load_experiments(EXPERIMENTS)
+@pytest.fixture(scope="module")
+def experiments():
+    return load_experiments(EXPERIMENTS)
+
+
+def test_every_claim_names_variants_its_experiment_runs(experiments) -> None:
     for claim in CLAIMS:
         variants = experiments.entry(claim.experiment).variants
         assert {claim.a, claim.b} - {""} <= set(variants), claim.text
@@ -153,6 +157,5 @@ def test_every_claim_names_variants_its_experiment_runs() -> None:
     (("lunarlander-large", "ddqn-explicit-target-steps32"), ("lunarlander-large-sweep", "ddqn-explicit-target-steps32")),
     (("lunarlander-large", "mlp"), ("lunarlander-large-sweep", "mlp")),
 ])
-def test_a_claims_row_that_repeats_another_experiments_row_is_its_training(row, source) -> None:
-    experiments = load_experiments(EXPERIMENTS)
+def test_a_claims_row_that_repeats_another_experiments_row_is_its_training(experiments, row, source) -> None:
     assert training_key(experiments.resolve(*row, "full"), 0) == training_key(experiments.resolve(*source, "full"), 0)

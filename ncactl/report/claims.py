@@ -19,7 +19,7 @@ A claim needs at least two done runs per compared variant (one for ``never``); o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -55,6 +55,22 @@ _TARGET = "explicit-target, ours"  # the explicit objective that passes the succ
 _SUCCESS_TEST = ("the success test (xi inside the lattice, C(r) decaying, the lattice alive, the outputs seeing the "
                  "input) replaced the first reproduction's check of xi alone (above a floor, at most the lattice size)")
 
+
+def _from_explicit_target(claim: Claim, a: str, b: str | None = None) -> Claim:
+    """``claim`` checked again on runs that start from explicit-target (ours), the explicit objective
+    that passes the success test; ``a`` (and ``b``, else the claim's own) are its variants there."""
+    return replace(claim, text=f"{claim.text} ({_TARGET})", a=a, b=claim.b if b is None else b, changed="")
+
+
+_TABLE4 = Claim("Explicit criticality pre-training beats implicit", "Table IV", "table4", "greater",
+                "explicit", "implicit", "1364 vs 1198", f"{_LOOP}; {_GATED}")
+_TABLE5 = Claim("The evolution strategy is a viable alternative to DDQN", "Table V", "table5", "similar",
+                "es", "ddqn", "1308 vs 1364", f"{_LOOP}; {_GATED}")
+_LUNAR_DDQN = Claim("On LunarLander, DDQN never reaches a score of 200", "Fig. 19", "lunarlander", "never",
+                    "ddqn", thesis="no run", changed=f"{_LUNAR_LOOP}; {_GATED}")
+_LUNAR_ES = Claim("On LunarLander, the evolution strategy improves but never reaches 200", "Fig. 20", "lunarlander",
+                  "never", "es", thesis="no run", changed=_GATED)
+
 CLAIMS: tuple[Claim, ...] = (
     Claim("The new architecture trains better than the old one", "Table I", "table1", "greater",
           "new", "old", "750 vs 52", _LOOP),
@@ -66,24 +82,16 @@ CLAIMS: tuple[Claim, ...] = (
           "new-no-pre-process", "new-no-post-process", "194 vs 50", _LOOP),
     Claim("Implicit criticality pre-training beats standard pre-training", "Table III", "table3", "greater",
           "implicit", "standard", "1198 vs 750", _LOOP),
-    Claim("Explicit criticality pre-training beats implicit", "Table IV", "table4", "greater",
-          "explicit", "implicit", "1364 vs 1198", f"{_LOOP}; {_GATED}"),
-    Claim(f"Explicit criticality pre-training beats implicit ({_TARGET})", "Table IV", "table4", "greater",
-          "explicit-target", "implicit", "1364 vs 1198"),
+    _TABLE4,
+    _from_explicit_target(_TABLE4, "explicit-target"),
     Claim("Explicit pre-training is prone to failure; implicit always succeeds", "Sections V-VI", "pretraining",
           "reliability", "explicit", "implicit", "no rate given", _SUCCESS_TEST),
-    Claim("The evolution strategy is a viable alternative to DDQN", "Table V", "table5", "similar",
-          "es", "ddqn", "1308 vs 1364", f"{_LOOP}; {_GATED}"),
-    Claim(f"The evolution strategy is a viable alternative to DDQN ({_TARGET})", "Table V", "table5", "similar",
-          "es-explicit-target", "ddqn-explicit-target", "1308 vs 1364"),
-    Claim("On LunarLander, DDQN never reaches a score of 200", "Fig. 19", "lunarlander", "never",
-          "ddqn", thesis="no run", changed=f"{_LUNAR_LOOP}; {_GATED}"),
-    Claim(f"On LunarLander, DDQN never reaches a score of 200 ({_TARGET})", "Fig. 19", "lunarlander", "never",
-          "ddqn-explicit-target", thesis="no run"),
-    Claim("On LunarLander, the evolution strategy improves but never reaches 200", "Fig. 20", "lunarlander",
-          "never", "es", thesis="no run", changed=_GATED),
-    Claim(f"On LunarLander, the evolution strategy improves but never reaches 200 ({_TARGET})", "Fig. 20",
-          "lunarlander", "never", "es-explicit-target", thesis="no run"),
+    _TABLE5,
+    _from_explicit_target(_TABLE5, "es-explicit-target", "ddqn-explicit-target"),
+    _LUNAR_DDQN,
+    _from_explicit_target(_LUNAR_DDQN, "ddqn-explicit-target"),
+    _LUNAR_ES,
+    _from_explicit_target(_LUNAR_ES, "es-explicit-target"),
     Claim("A larger lattice would let the NCA find a LunarLander policy (the thesis's conjecture, not tested there)",
           "Discussion of Fig. 20", "lunarlander-large", "greater", "ddqn-explicit-target-steps32",
           "ddqn-explicit-target-10x10", thesis="not tested"),
