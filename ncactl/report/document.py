@@ -16,9 +16,10 @@ from pathlib import Path
 
 import pandas as pd
 
-from ncactl.env_facts import ENV_INFO
+from ncactl.env_facts import ENV_INFO, LUNARLANDER
 from ncactl.report.claims import VERDICT_RULE, beside_first, claims_table
-from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves
+from ncactl.report.figures import lattice_channels, pretrain_curves, validation_curves, validation_points
+from ncactl.report.holding import holding_lines
 from ncactl.report.paper import paper_note
 from ncactl.report.tables import (
     GLOSSARY,
@@ -301,6 +302,10 @@ def _experiment_section(
     env = _single(runs, "env")
     facts = ENV_INFO.get(env)
     thresholds = (facts.success_low, facts.success_high) if facts else None
+    if env == LUNARLANDER and facts:  # success % counts one point above 200; these lines count landing policies
+        mlp = sorted(runs.loc[runs["arch"] == "mlp", "variant"].unique()) if "arch" in runs else []
+        points = validation_points(_done_only(evals, runs), name, stage=validation_stage)
+        lines += holding_lines(points, variants, facts.success_high, mlp)
     controls = sorted(runs["control"].dropna().unique()) if "control" in runs else []
     xlabel = (
         " / ".join(f"{_XLABELS.get(c, 'step')} ({c.upper()})" for c in controls)
