@@ -218,7 +218,7 @@ def _machine_hours(job_hours: float) -> list[str]:
     if not math.isfinite(job_hours):
         return []
     return ["", f"All current runs: {job_hours:.1f} job hours, about {job_hours / 2:.1f} machine hours on a 2-core "
-                "machine running two jobs at a time (`make reproduce`'s WORKERS=2)."]
+                "machine running two jobs at a time (`make reproduce`'s WORKERS=2).", ""]
 
 
 def _run_counts(runs: pd.DataFrame) -> dict:
