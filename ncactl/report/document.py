@@ -302,9 +302,10 @@ def _experiment_section(
     env = _single(runs, "env")
     facts = ENV_INFO.get(env)
     thresholds = (facts.success_low, facts.success_high) if facts else None
+    done_evals = _done_only(evals, runs)
     if env == LUNARLANDER and facts:  # success % counts one point above 200; these lines count landing policies
         mlp = sorted(runs.loc[runs["arch"] == "mlp", "variant"].unique()) if "arch" in runs else []
-        points = validation_points(_done_only(evals, runs), name, stage=validation_stage)
+        points = validation_points(done_evals, name, stage=validation_stage)
         lines += holding_lines(points, variants, facts.success_high, mlp)
     controls = sorted(runs["control"].dropna().unique()) if "control" in runs else []
     xlabel = (
@@ -313,7 +314,7 @@ def _experiment_section(
         else _XLABELS.get(controls[0] if controls else "", "training step")
     )
     figure = validation_curves(
-        _done_only(evals, runs),
+        done_evals,
         name,
         variants,
         figures_dir / f"curves_{slug}.png",
