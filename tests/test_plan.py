@@ -26,7 +26,7 @@ def test_the_plan_says_done_run_and_reuse_and_estimates_from_the_stored_run(tmp_
     store = Store(tmp_path / "results")
     run_jobs(expand(experiments, ["table3"], scale="full", seed=0, variants=["standard"]), store)
     stored = store.manifest(store.run_dir("table3", "standard", 0))["wall_s"]
-    # table2 "new" is table3 "standard" (the same training): copied, never run
+    # table2 "new" is table3 "implicit" (the same training), which this call runs: copied, never run
     jobs = expand(experiments, ["table3"], scale="full") + expand(experiments, ["table2"], scale="full", variants=["new"])
     planned = plan(jobs, store)
     actions = {(p.job.spec.experiment, p.job.spec.variant, p.job.seed): p.action for p in planned}
@@ -104,3 +104,17 @@ def test_a_retry_of_a_failed_run_is_priced_from_its_own_try(tmp_path: Path) -> N
     manifest_file.write_text(json.dumps(manifest))
     found = estimates(plan(jobs, store), store)
     assert not found["table3/standard/seed=1"].retry and found["table3/standard/seed=1"].source == "table3/standard"
+
+
+def test_a_copied_run_prices_its_own_variant_with_the_training_it_copies(tmp_path: Path) -> None:
+    experiments = load_experiments(tiny(tmp_path))
+    store = Store(tmp_path / "results")
+    # table2 "new" seed 0 is a copy of table3 "implicit" seed 0: its variant has no training of its own
+    run_jobs(expand(experiments, ["table3"], scale="full", seed=0, variants=["implicit"])
+             + expand(experiments, ["table2"], scale="full", seed=0, variants=["new"]), store)
+    copied = store.manifest(store.run_dir("table2", "new", 0))
+    assert copied["reused_from"] and copied["wall_s"] == store.manifest(store.run_dir("table3", "implicit", 0))["wall_s"]
+    planned = plan(expand(experiments, ["table2"], scale="full", seed=1, variants=["new"]), store)
+    assert [p.action for p in planned] == ["run"]
+    found = estimates(planned, store)["table2/new/seed=1"]
+    assert (found.source, found.seconds, found.runs) == ("table2/new", copied["wall_s"], 1)

@@ -3,10 +3,11 @@
 The action is what :func:`ncactl.protocol.run_jobs` would do with the job now: ``run`` it, ``reuse``
 a stored training or one an earlier job of the same call does (a copy), skip it as ``done``, or,
 for a cache-only pre-training job, find it ``cached``. The estimate is the median wall time of the
-stored runs most like the job, which ran on the machines their manifests name: first the trained
-(not copied) done runs of the same experiment and variant at the same scale and code version, else
-those of the same environment, control, architecture and pre-training method at that scale, else
-those of the same environment, control and architecture (whatever their pre-training). A job whose
+stored runs most like the job, which ran on the machines their manifests name: first the done runs
+of the same experiment and variant at the same scale and code version (a copy counts with the wall
+time of the training it copies, which its manifest keeps), else the trained (not copied) runs of
+the same environment, control, architecture and pre-training method at that scale, else those of
+the same environment, control and architecture (whatever their pre-training). A job whose
 own earlier try is stored as a failure that a rerun repeats (same run id; a failed pre-training gate
 or a divergence) is a retry, priced from that try instead: a run is deterministic, so a retry fails
 again the same way, a divergence in its time and a gate in seconds (its attempts are cached; a try
@@ -70,17 +71,18 @@ def _action(job: Job, store: Store, force: bool, skip_failed: bool) -> str:
 
 
 def _trained_runs(store: Store) -> list[dict]:
-    """(experiment, variant, kind, wall_s) of every done run of this scale and CODE_VERSION that trained itself."""
+    """(experiment, variant, kind, wall_s, copied) of every done run of this scale and CODE_VERSION; a
+    copy's wall_s is its training's (:meth:`Store.reuse_run` keeps it)."""
     rows = []
     for folder in store.run_folders():
         manifest = store.manifest(folder)
-        if not manifest or manifest.get("status") != "done" or manifest.get("reused_from") \
+        if not manifest or manifest.get("status") != "done" \
                 or manifest.get("code_version") != CODE_VERSION or not manifest.get("wall_s"):
             continue
         summary = manifest.get("summary", {})
         rows.append({"experiment": manifest["experiment"], "variant": manifest["variant"],
                      "kind": (summary.get("env"), summary.get("control"), summary.get("arch"), summary.get("pretrain")),
-                     "wall_s": float(manifest["wall_s"])})
+                     "wall_s": float(manifest["wall_s"]), "copied": bool(manifest.get("reused_from"))})
     return rows
 
 
@@ -95,7 +97,7 @@ def estimate(job: Job, trained: list[dict]) -> Estimate | None:
     control = "none" if spec.stage != "train" or job.cache_only else spec.control
     kind = (spec.env.id, control, spec.arch, spec.pretrain.method)
     for width, what in ((4, ""), (3, ", any pre-training")):
-        alike = [r["wall_s"] for r in trained if r["kind"][:width] == kind[:width]]
+        alike = [r["wall_s"] for r in trained if r["kind"][:width] == kind[:width] and not r["copied"]]
         if alike:
             return Estimate(statistics.median(alike), len(alike), " / ".join(map(str, kind[:width])) + f" runs{what}")
     return None
