@@ -118,3 +118,26 @@ def test_a_copied_run_prices_its_own_variant_with_the_training_it_copies(tmp_pat
     assert [p.action for p in planned] == ["run"]
     found = estimates(planned, store)["table2/new/seed=1"]
     assert (found.source, found.seconds, found.runs) == ("table2/new", copied["wall_s"], 1)
+
+
+def test_a_retry_of_a_failed_gate_is_priced_at_nothing_while_its_attempts_are_cached(tmp_path: Path) -> None:
+    import shutil
+
+    spec_file = dict(TINY_FILE, experiments={"table5": {**TINY_FILE["experiments"]["table5"], "overrides": {
+        "pretrain": {"method": "explicit", "gate_methods": ["explicit"]}}}})
+    path = tmp_path / "experiments.yaml"
+    path.write_text(yaml.safe_dump(spec_file))
+    experiments = load_experiments(path)
+    store = Store(tmp_path / "results")
+    jobs = expand(experiments, ["table5"], scale="full", seed=0)
+    tried = run_jobs(jobs, store)  # the tiny explicit pre-training fails the success test
+    assert tried.count("failed") == 2 and all(o.reason.startswith("PretrainingFailed") for o in tried.failed)
+    planned = plan(jobs, store)
+    assert [p.action for p in planned] == ["run", "run"]
+    found = estimates(planned, store)
+    assert all(found[p.job.name].retry and found[p.job.name].seconds == 0.0 for p in planned)
+    assert "0 s: their gates' attempts are cached and fail" in summary_rows(planned, found)[0]["source"]
+    shutil.rmtree(store.root / "cache")  # without its attempts the rerun computes them again: priced as the try took
+    found = estimates(plan(jobs, store), store)
+    walls = {p.job.name: store.manifest(store.run_dir("table5", p.job.spec.variant, 0))["wall_s"] for p in planned}
+    assert {name: e.seconds for name, e in found.items()} == walls

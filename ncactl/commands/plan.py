@@ -10,8 +10,8 @@ the same environment, control, architecture and pre-training method at that scal
 the same environment, control and architecture (whatever their pre-training). A job whose
 own earlier try is stored as a failure that a rerun repeats (same run id; a failed pre-training gate
 or a divergence) is a retry, priced from that try instead: a run is deterministic, so a retry fails
-again the same way, a divergence in its time and a gate in seconds (its attempts are cached; a try
-that computed them itself overstates it).
+again the same way, a divergence in its time. A failed gate whose attempts are all still cached is
+priced at 0 s: its rerun reads them and fails in seconds, however long the try that computed them took.
 """
 
 from __future__ import annotations
@@ -22,13 +22,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ncactl.options import ProtocolOptions
-from ncactl.protocol import Job, PretrainingFailed, _pretraining_cached, protocol_jobs, split_duplicates
-from ncactl.records import TrainingDiverged
+from ncactl.protocol import Job, PretrainingFailed, _pretraining_cached, gate, protocol_jobs, split_duplicates
+from ncactl.records import TrainingDiverged, no_progress
 from ncactl.specs import Experiments, SpecError, load_experiments
 from ncactl.store import CODE_VERSION, FULL_SCALE, Store, scale_suffix
 
 REPEATED_FAILURES = (f"{PretrainingFailed.__name__}:", f"{TrainingDiverged.__name__}:")
 """Stored failure reasons a rerun repeats: every gate attempt is cached, and a diverging run starts over."""
+
+
+CACHED_GATE = "cached failing gate"
+"""The source of a retry's estimate when its gate's attempts are all cached and fail (priced 0 s)."""
 
 
 @dataclass(frozen=True)
@@ -110,10 +114,25 @@ def failed_try(job: Job, store: Store) -> Estimate | None:
     if job.cache_only:
         return None
     manifest = store.stored_manifest(job.spec, job.seed) or {}
-    if manifest.get("status") != "failed" or not str(manifest.get("reason", "")).startswith(REPEATED_FAILURES) \
-            or not manifest.get("wall_s"):
+    reason = str(manifest.get("reason", ""))
+    if manifest.get("status") != "failed" or not reason.startswith(REPEATED_FAILURES) or not manifest.get("wall_s"):
         return None
+    cached_gate = reason.startswith(REPEATED_FAILURES[0]) and fails_at_cached_gate(job, store)
+    if cached_gate:
+        return Estimate(0.0, 1, CACHED_GATE, retry=True)
     return Estimate(float(manifest["wall_s"]), 1, "failed try", retry=True)
+
+
+def fails_at_cached_gate(job: Job, store: Store) -> bool:
+    """Whether a gated training has every attempt its gate needs cached and none of them passes:
+    then it fails at the gate in seconds, computing nothing."""
+    if not job.spec.pretrain.gated or job.spec.stage != "train":
+        return False
+    try:
+        gate(job, store, no_progress, computed=False)
+    except PretrainingFailed:
+        return True
+    return False
 
 
 def estimates(planned: list[PlannedJob], store: Store) -> dict[str, Estimate | None]:
@@ -140,7 +159,7 @@ def summary_rows(planned: list[PlannedJob], found: dict[str, Estimate | None]) -
         row = rows.setdefault((spec.experiment, item.job.scale, spec.variant),
                               {"experiment": spec.experiment, "scale": item.job.scale, "variant": spec.variant,
                                "run": 0, "reuse": 0, "done": 0, "cached": 0, "hours": 0.0, "unestimated": 0,
-                               "retries": 0, "retry_hours": 0.0, "source": ""})
+                               "retries": 0, "retry_hours": 0.0, "cached_gates": 0, "source": ""})
         row[item.action] += 1
         if item.action == "run":
             guess = found.get(item.job.name)
@@ -151,12 +170,17 @@ def summary_rows(planned: list[PlannedJob], found: dict[str, Estimate | None]) -
             if guess.retry:
                 row["retries"] += 1
                 row["retry_hours"] += guess.seconds / 3600
+                row["cached_gates"] += guess.source == CACHED_GATE
             else:
                 row["source"] = f"median {guess.seconds / 60:.1f} min of {guess.runs} stored {guess.source}"
     for row in rows.values():
         if row["retries"]:
-            retried = (f"{row['retries']} retr{'y' if row['retries'] == 1 else 'ies'} of failed tries, "
-                       f"{_duration(row['retry_hours'] * 3600)} as they took (--skip-failed skips them)")
+            cached = row["cached_gates"]
+            took = ("0 s: their gates' attempts are cached and fail" if cached == row["retries"] else
+                    f"{_duration(row['retry_hours'] * 3600)} as they took"
+                    + (f" ({cached} at a cached failing gate, 0 s)" if cached else ""))
+            retried = (f"{row['retries']} retr{'y' if row['retries'] == 1 else 'ies'} of failed tries, {took} "
+                       "(--skip-failed skips them)")
             row["source"] = f"{row['source']}; {retried}" if row["source"] else retried
     return list(rows.values())
 
