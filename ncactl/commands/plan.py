@@ -117,8 +117,7 @@ def failed_try(job: Job, store: Store) -> Estimate | None:
     reason = str(manifest.get("reason", ""))
     if manifest.get("status") != "failed" or not reason.startswith(REPEATED_FAILURES) or not manifest.get("wall_s"):
         return None
-    cached_gate = reason.startswith(REPEATED_FAILURES[0]) and fails_at_cached_gate(job, store)
-    if cached_gate:
+    if reason.startswith(REPEATED_FAILURES[0]) and fails_at_cached_gate(job, store):
         return Estimate(0.0, 1, CACHED_GATE, retry=True)
     return Estimate(float(manifest["wall_s"]), 1, "failed try", retry=True)
 
