@@ -7,9 +7,10 @@ from pathlib import Path
 import yaml
 from typer.testing import CliRunner
 
+from ncactl.checkpoint import Checkpoint
 from ncactl.cli import app
 from ncactl.commands.plan import estimates, plan, summary_rows
-from ncactl.protocol import expand, run_jobs
+from ncactl.protocol import expand, job_checkpoint, run_jobs
 from ncactl.specs import load_experiments
 from ncactl.store import Store
 from tests.test_protocol import TINY_FILE
@@ -141,3 +142,18 @@ def test_a_retry_of_a_failed_gate_is_priced_at_nothing_while_its_attempts_are_ca
     found = estimates(plan(jobs, store), store)
     walls = {p.job.name: store.manifest(store.run_dir("table5", p.job.spec.variant, 0))["wall_s"] for p in planned}
     assert {name: e.seconds for name, e in found.items()} == walls
+
+
+def test_a_job_with_a_checkpoint_is_priced_at_its_own_pace_for_the_steps_left(tmp_path: Path) -> None:
+    experiments = load_experiments(tiny(tmp_path))
+    store = Store(tmp_path / "results")
+    jobs = expand(experiments, ["table3"], scale="full", seed=0, variants=["standard"])
+    steps = jobs[0].spec.ddqn.steps
+    job_checkpoint(jobs[0], store).save({"step": 2, "wall_s": 10.0})  # 5 s a step so far
+    planned = plan(jobs, store)
+    found = estimates(planned, store)[jobs[0].name]
+    assert (found.source, found.seconds, found.retry) == ("checkpoint", 5.0 * (steps - 2), False)
+    assert "1 resuming from checkpoints" in summary_rows(planned, {jobs[0].name: found})[0]["source"]
+    stale = job_checkpoint(jobs[0], store)
+    Checkpoint(stale.file, key="an older run id", every_s=0.0).save({"step": 2, "wall_s": 10.0})
+    assert estimates(plan(jobs, store), store)[jobs[0].name] is None  # not resumed, and nothing stored to price from

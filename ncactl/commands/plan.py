@@ -12,6 +12,8 @@ own earlier try is stored as a failure that a rerun repeats (same run id; a fail
 or a divergence) is a retry, priced from that try instead: a run is deterministic, so a retry fails
 again the same way, a divergence in its time. A failed gate whose attempts are all still cached is
 priced at 0 s: its rerun reads them and fails in seconds, however long the try that computed them took.
+A DDQN job with a checkpoint of its run id resumes from it, and is priced at its own pace: the
+checkpoint's training seconds per step times the steps left (its pre-training is cached by then).
 """
 
 from __future__ import annotations
@@ -22,7 +24,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ncactl.options import ProtocolOptions
-from ncactl.protocol import Job, PretrainingFailed, _pretraining_cached, gate, protocol_jobs, split_duplicates
+from ncactl.protocol import (
+    Job,
+    PretrainingFailed,
+    _pretraining_cached,
+    gate,
+    job_checkpoint,
+    protocol_jobs,
+    split_duplicates,
+)
 from ncactl.records import TrainingDiverged, no_progress
 from ncactl.specs import Experiments, SpecError, load_experiments
 from ncactl.store import CODE_VERSION, FULL_SCALE, Store, scale_suffix
@@ -33,6 +43,9 @@ REPEATED_FAILURES = (f"{PretrainingFailed.__name__}:", f"{TrainingDiverged.__nam
 
 CACHED_GATE = "cached failing gate"
 """The source of a retry's estimate when its gate's attempts are all cached and fail (priced 0 s)."""
+
+CHECKPOINT = "checkpoint"
+"""The source of a resumed job's estimate: the rest of its steps at its checkpoint's pace."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +135,17 @@ def failed_try(job: Job, store: Store) -> Estimate | None:
     return Estimate(float(manifest["wall_s"]), 1, "failed try", retry=True)
 
 
+def resumed_try(job: Job, store: Store) -> Estimate | None:
+    """The time a DDQN job's checkpoint (same run id) says is left, at the pace it trained so far, or
+    None without one."""
+    checkpoint = job_checkpoint(job, store)
+    saved = checkpoint.load() if checkpoint is not None else None
+    if saved is None:
+        return None
+    step, steps = int(saved["step"]), job.spec.ddqn.steps
+    return Estimate(float(saved["wall_s"]) * (steps - step) / step, 1, CHECKPOINT)
+
+
 def fails_at_cached_gate(job: Job, store: Store) -> bool:
     """Whether a gated training has every attempt its gate needs cached and none of them passes:
     then it fails at the gate in seconds, computing nothing."""
@@ -145,7 +169,8 @@ def estimates(planned: list[PlannedJob], store: Store) -> dict[str, Estimate | N
         scaled = Store(store.root, scale)
         if scale not in trained:
             trained[scale] = _trained_runs(scaled)
-        out[item.job.name] = failed_try(item.job, scaled) or estimate(item.job, trained[scale])
+        out[item.job.name] = (failed_try(item.job, scaled) or resumed_try(item.job, scaled)
+                              or estimate(item.job, trained[scale]))
     return out
 
 
@@ -158,7 +183,8 @@ def summary_rows(planned: list[PlannedJob], found: dict[str, Estimate | None]) -
         row = rows.setdefault((spec.experiment, item.job.scale, spec.variant),
                               {"experiment": spec.experiment, "scale": item.job.scale, "variant": spec.variant,
                                "run": 0, "reuse": 0, "done": 0, "cached": 0, "hours": 0.0, "unestimated": 0,
-                               "retries": 0, "retry_hours": 0.0, "cached_gates": 0, "source": ""})
+                               "retries": 0, "retry_hours": 0.0, "cached_gates": 0, "resumes": 0,
+                               "resume_hours": 0.0, "source": ""})
         row[item.action] += 1
         if item.action == "run":
             guess = found.get(item.job.name)
@@ -170,9 +196,16 @@ def summary_rows(planned: list[PlannedJob], found: dict[str, Estimate | None]) -
                 row["retries"] += 1
                 row["retry_hours"] += guess.seconds / 3600
                 row["cached_gates"] += guess.source == CACHED_GATE
+            elif guess.source == CHECKPOINT:
+                row["resumes"] += 1
+                row["resume_hours"] += guess.seconds / 3600
             else:
                 row["source"] = f"median {guess.seconds / 60:.1f} min of {guess.runs} stored {guess.source}"
     for row in rows.values():
+        if row["resumes"]:
+            resumed = (f"{row['resumes']} resuming from checkpoints "
+                       f"({_duration(row['resume_hours'] * 3600)} left at their own pace)")
+            row["source"] = _joined(row["source"], resumed)
         if row["retries"]:
             cached = row["cached_gates"]
             took = ("0 s: their gates' attempts are cached and fail" if cached == row["retries"] else
@@ -180,8 +213,12 @@ def summary_rows(planned: list[PlannedJob], found: dict[str, Estimate | None]) -
                     + (f" ({cached} at a cached failing gate, 0 s)" if cached else ""))
             retried = (f"{row['retries']} retr{'y' if row['retries'] == 1 else 'ies'} of failed tries, {took} "
                        "(--skip-failed skips them)")
-            row["source"] = f"{row['source']}; {retried}" if row["source"] else retried
+            row["source"] = _joined(row["source"], retried)
     return list(rows.values())
+
+
+def _joined(source: str, more: str) -> str:
+    return f"{source}; {more}" if source else more
 
 
 def _duration(seconds: float) -> str:
@@ -209,7 +246,7 @@ def plan_lines(names: list[str], experiments: Experiments, options: ProtocolOpti
                  f"{f', {unknown} without a stored run to estimate from' if unknown else ''}; about "
                  f"{total / workers:.1f} h of wall time on {workers} worker(s)), "
                  f"{sum(r['reuse'] for r in rows)} to copy, {sum(r['done'] + r['cached'] for r in rows)} already done. "
-                 "Estimates are medians of stored runs' wall times, on the machines that ran them.")
+                 "Estimates are medians of stored runs' wall times, or a checkpoint's pace, on the machines that ran them.")
     return lines
 
 
